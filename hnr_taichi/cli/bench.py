@@ -1,0 +1,531 @@
+"""Kernel benchmark (``hnr-bench``): the project's ops against peers on HNR-shaped workloads.
+
+Writes JSON rows (op, workload, sizes, backend, versions, median and spread over repeats,
+first-call time separately, agreement with the peer) and prints a table. CPU backend; the
+thread count is fixed (default 2) for Taichi, torch, scipy and open3d alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _versions() -> dict[str, str]:
+    import scipy
+
+    import hnr_taichi
+
+    out = {
+        "hnr_taichi": hnr_taichi.__version__,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "python": platform.python_version(),
+        "cpu": platform.processor() or platform.machine(),
+    }
+    try:
+        import taichi
+
+        out["taichi"] = ".".join(map(str, taichi.__version__))
+    except Exception:  # pragma: no cover - reporting only
+        pass
+    for mod in ("open3d", "sklearn"):
+        try:
+            out[mod] = __import__(mod).__version__
+        except Exception:
+            out[mod] = "missing"
+    return out
+
+
+def _time(fn: Callable[[], object], repeats: int) -> dict[str, float]:
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    ts.sort()
+    q1 = ts[len(ts) // 4]
+    q3 = ts[(3 * len(ts)) // 4]
+    return {
+        "median_ms": 1e3 * statistics.median(ts),
+        "min_ms": 1e3 * ts[0],
+        "iqr_ms": 1e3 * (q3 - q1),
+        "first_call_ms": 1e3 * first,
+        "repeats": repeats,
+    }
+
+
+class Bench:
+    def __init__(self, repeats: int, threads: int):
+        self.rows: list[dict] = []
+        self.repeats = repeats
+        self.threads = threads
+        self.versions = _versions()
+
+    def add(self, op: str, workload: str, method: str, sizes: dict, timing: dict, **extra) -> dict:
+        row = {
+            "op": op,
+            "workload": workload,
+            "method": method,
+            "sizes": sizes,
+            "backend": "cpu",
+            "threads": self.threads,
+            **timing,
+            **extra,
+            "versions": self.versions,
+        }
+        self.rows.append(row)
+        ratio = extra.get("agree")
+        note = f" agree={ratio:.4f}" if ratio is not None else ""
+        print(
+            f"{op:<14} {workload:<22} {method:<28} {timing['median_ms']:>10.2f} ms "
+            f"(iqr {timing['iqr_ms']:.2f}, first {timing['first_call_ms']:.1f}){note}",
+            flush=True,
+        )
+        return row
+
+
+def _ray_queries(origins, directions, n_samples, far=10.0):
+    from hnr_taichi.ops.sampling import sample_times
+
+    t = sample_times(0.0, far, n_samples, dtype=origins.dtype, device=origins.device)
+    return (origins[:, None] + t[None, :, None] * directions[:, None]).reshape(-1, 3).contiguous()
+
+
+def _agree(idx_a: np.ndarray, idx_b: np.ndarray) -> float:
+    return float((idx_a == idx_b).all(axis=1).mean())
+
+
+def bench_knn(
+    b: Bench,
+    name: str,
+    pts: torch.Tensor,
+    queries: torch.Tensor,
+    k: int,
+    radius: float,
+    *,
+    cell: float,
+    peers: bool,
+    sklearn_peer: bool,
+    ref_subset: int,
+) -> None:
+    import hnr_taichi as ht
+    from hnr_taichi import reference
+
+    sizes = {
+        "n_points": pts.shape[0],
+        "n_queries": queries.shape[0],
+        "k": k,
+        "radius": radius,
+        "cell_size": cell,
+    }
+    grid = ht.build_hash_grid(pts, cell)
+    ours = ht.radius_knn(grid, queries, k, radius)
+    ours_idx = ours.idx.numpy()
+    b.add(
+        "build_hash_grid",
+        name,
+        "taichi",
+        sizes,
+        _time(lambda: ht.build_hash_grid(pts, cell), b.repeats),
+    )
+    b.add(
+        "radius_knn",
+        name,
+        "taichi query",
+        sizes,
+        _time(lambda: ht.radius_knn(grid, queries, k, radius), b.repeats),
+    )
+    total = b.add(
+        "radius_knn",
+        name,
+        "taichi build+query",
+        sizes,
+        _time(lambda: ht.radius_knn(ht.build_hash_grid(pts, cell), queries, k, radius), b.repeats),
+    )
+    if not peers:
+        return
+    from scipy.spatial import cKDTree
+
+    pn, qn = pts.numpy().astype(np.float64), queries.numpy().astype(np.float64)
+
+    def ckd():
+        return cKDTree(pn).query(qn, k=k, distance_upper_bound=radius, workers=-1)
+
+    d, i = ckd()
+    i = np.where(np.isfinite(d), i, -1).reshape(len(qn), k)
+    row = b.add(
+        "radius_knn",
+        name,
+        "scipy cKDTree build+query",
+        sizes,
+        _time(ckd, b.repeats),
+        agree=_agree(ours_idx, i),
+    )
+    row["speedup_taichi"] = row["median_ms"] / total["median_ms"]
+    tree = cKDTree(pn)
+    b.add(
+        "radius_knn",
+        name,
+        "scipy cKDTree query",
+        sizes,
+        _time(lambda: tree.query(qn, k=k, distance_upper_bound=radius, workers=-1), b.repeats),
+    )
+    try:
+        import open3d as o3d
+
+        p3 = o3d.core.Tensor(pts.numpy())
+        q3 = o3d.core.Tensor(queries.numpy())
+
+        def o3d_run():
+            nns = o3d.core.nns.NearestNeighborSearch(p3)
+            nns.hybrid_index(radius)
+            return nns.hybrid_search(q3, radius, k)
+
+        oi = o3d_run()[0].numpy().astype(np.int64)
+        row = b.add(
+            "radius_knn",
+            name,
+            "open3d hybrid build+query",
+            sizes,
+            _time(o3d_run, max(1, b.repeats // 2)),
+            agree=_agree(ours_idx, oi),
+        )
+        row["speedup_taichi"] = row["median_ms"] / total["median_ms"]
+    except Exception as exc:  # pragma: no cover - reporting only
+        print(f"open3d peer skipped: {exc}", file=sys.stderr)
+    if sklearn_peer:
+        try:
+            from sklearn.neighbors import NearestNeighbors
+
+            def skl():
+                nn = NearestNeighbors(n_neighbors=k, algorithm="kd_tree", n_jobs=b.threads).fit(pn)
+                dd, ii = nn.kneighbors(qn)
+                return np.where(dd <= radius, ii, -1)
+
+            si = skl()
+            row = b.add(
+                "radius_knn",
+                name,
+                "sklearn kd_tree build+query",
+                sizes,
+                _time(skl, 1),
+                agree=_agree(ours_idx, si),
+            )
+            row["speedup_taichi"] = row["median_ms"] / total["median_ms"]
+        except Exception as exc:  # pragma: no cover
+            print(f"sklearn peer skipped: {exc}", file=sys.stderr)
+    sub = queries[:ref_subset]
+    ref = reference.radius_knn(pts, sub, k, radius)
+    tref = _time(lambda: reference.radius_knn(pts, sub, k, radius), 1)
+    b.add(
+        "radius_knn",
+        name,
+        f"torch reference ({len(sub)} queries)",
+        {**sizes, "n_queries": len(sub)},
+        tref,
+        agree=_agree(ours_idx[: len(sub)], ref.idx.numpy()),
+    )
+
+
+def bench_composite(b: Bench, n_rays: int, n_samples: int, c: int) -> None:
+    import hnr_taichi as ht
+    from hnr_taichi import reference
+
+    g = torch.Generator().manual_seed(0)
+    n = n_rays * n_samples
+    sizes = {"n_rays": n_rays, "n_samples": n, "c": c}
+    ri = torch.arange(n_rays).repeat_interleave(n_samples)
+    sig = (torch.rand(n, generator=g) * 2).requires_grad_()
+    val = torch.rand(n, c, generator=g).requires_grad_()
+    delta = torch.full((n,), 10.0 / n_samples)
+    t = torch.arange(n_samples, dtype=torch.float32).repeat(n_rays) * (10.0 / n_samples)
+    up = torch.rand(n_rays, c, generator=g)
+
+    def fwd(fn):
+        with torch.no_grad():
+            return fn(sig, val, delta, ri, n_rays, t=t)
+
+    def fwd_bwd(fn):
+        out = fn(sig, val, delta, ri, n_rays, t=t)
+        torch.autograd.grad((out.values * up).sum() + out.depth.sum(), (sig, val))
+
+    a = fwd(ht.composite).values
+    r = fwd(reference.composite).values
+    err = float((a - r).abs().max())
+    rows = {}
+    for label, fn in (("taichi", ht.composite), ("torch reference", reference.composite)):
+        rows[(label, "fwd")] = b.add(
+            "composite",
+            "packed 1M",
+            f"{label} forward",
+            sizes,
+            _time(lambda fn=fn: fwd(fn), b.repeats),
+            max_abs_diff=err,
+        )
+        rows[(label, "fb")] = b.add(
+            "composite",
+            "packed 1M",
+            f"{label} forward+backward",
+            sizes,
+            _time(lambda fn=fn: fwd_bwd(fn), b.repeats),
+        )
+    for key in ("fwd", "fb"):
+        rows[("torch reference", key)]["speedup_taichi"] = (
+            rows[("torch reference", key)]["median_ms"] / rows[("taichi", key)]["median_ms"]
+        )
+
+
+def bench_sparse(b: Bench, pts: torch.Tensor, mlp_dtype: torch.dtype) -> None:
+    """One 7 x 7 future view: sparse vs dense sampling, neighbours and the paper's MLP."""
+    import hnr_taichi as ht
+    from hnr_taichi import workloads
+
+    o, d = workloads.panorama_rays(n_views=1, grid=7, position=(2.5, 2.5, 1.25))
+    grid = ht.build_hash_grid(pts, 1.0)
+    sizes = {
+        "n_points": pts.shape[0],
+        "n_rays": 49,
+        "n_samples_per_ray": 256,
+        "k": 4,
+        "radius": 1.0,
+    }
+    s = ht.sample_rays(grid, o, d, 0.0, 10.0, 256, 1.0)
+    kept = s.t.shape[0]
+    dense_q = _ray_queries(o, d, 256)
+    frac = kept / dense_q.shape[0]
+
+    def sparse():
+        ss = ht.sample_rays(grid, o, d, 0.0, 10.0, 256, 1.0)
+        return ht.radius_knn(grid, ss.positions, 4, 1.0)
+
+    def dense():
+        return ht.radius_knn(grid, dense_q, 4, 1.0)
+
+    tsp = b.add(
+        "sparse_sampling",
+        "one 7x7 view",
+        "sample_rays + radius_knn (sparse)",
+        sizes,
+        _time(sparse, b.repeats),
+        kept_samples=kept,
+        kept_fraction=frac,
+    )
+    tde = b.add(
+        "sparse_sampling",
+        "one 7x7 view",
+        "radius_knn on all samples (dense)",
+        sizes,
+        _time(dense, b.repeats),
+        kept_samples=dense_q.shape[0],
+        kept_fraction=1.0,
+    )
+    tde["slowdown_vs_sparse"] = tde["median_ms"] / tsp["median_ms"]
+    # downstream: the paper's MLP_feature (4 x 512 -> 512, 8 hidden layers of 512, 513 out)
+    layers: list[torch.nn.Module] = [torch.nn.Linear(2048, 512), torch.nn.LayerNorm(512)]
+    for _ in range(8):
+        layers += [torch.nn.Linear(512, 512), torch.nn.ReLU()]
+    layers.append(torch.nn.Linear(512, 513))
+    mlp = torch.nn.Sequential(*layers).eval()
+    for label, n in (("sparse", kept), ("dense", dense_q.shape[0])):
+        x = torch.randn(n, 2048)
+
+        def run(x=x):
+            with (
+                torch.no_grad(),
+                torch.autocast("cpu", dtype=mlp_dtype, enabled=mlp_dtype != torch.float32),
+            ):
+                return mlp(x)
+
+        row = b.add(
+            "sparse_sampling",
+            "one 7x7 view",
+            f"paper MLP_feature on {label} samples",
+            {**sizes, "mlp_rows": n, "mlp_dtype": str(mlp_dtype)},
+            _time(run, max(2, b.repeats // 2)),
+        )
+        if label == "sparse":
+            mlp_sparse = row
+        else:
+            row["slowdown_vs_sparse"] = row["median_ms"] / mlp_sparse["median_ms"]
+            whole_sparse = tsp["median_ms"] + mlp_sparse["median_ms"]
+            whole_dense = tde["median_ms"] + row["median_ms"]
+            b.rows.append(
+                {
+                    "op": "sparse_sampling",
+                    "workload": "one 7x7 view",
+                    "method": "summary: sampling + neighbours + MLP",
+                    "sparse_ms": whole_sparse,
+                    "dense_ms": whole_dense,
+                    "dense_over_sparse": whole_dense / whole_sparse,
+                    "kept_fraction": frac,
+                    "versions": b.versions,
+                }
+            )
+            print(
+                f"sparse sampling: kept {kept}/{dense_q.shape[0]} samples ({100 * frac:.1f} %), "
+                f"view {whole_sparse:.1f} ms sparse vs {whole_dense:.1f} ms dense "
+                f"({whole_dense / whole_sparse:.1f}x)",
+                flush=True,
+            )
+
+
+_COMPILE_SCRIPT = r"""
+import json, time, torch
+torch.set_num_threads({threads})
+t0 = time.perf_counter()
+import hnr_taichi as ht
+ht.init('cpu')
+times = {{'import_init_s': time.perf_counter() - t0}}
+pts = torch.rand(1000, 3)
+def clock(name, fn):
+    t = time.perf_counter(); fn(); times[name] = time.perf_counter() - t
+g = None
+def build():
+    global g
+    g = ht.build_hash_grid(pts, 0.2)
+clock('build_hash_grid_s', build)
+clock('radius_knn_s', lambda: ht.radius_knn(g, torch.rand(100, 3), 4, 0.2))
+o, d = torch.rand(4, 3), torch.rand(4, 3) + 0.1
+clock('sample_rays_s', lambda: ht.sample_rays(g, o, d, 0.0, 1.0, 16, 0.2))
+s = torch.rand(8, requires_grad=True)
+def comp():
+    ri = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2])
+    out = ht.composite(s, torch.rand(8, 3), torch.full((8,), 0.1), ri, 3)
+    out.values.sum().backward()
+clock('composite_fwd_bwd_s', comp)
+print(json.dumps(times))
+"""
+
+
+def bench_compile(b: Bench) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, HNR_TAICHI_CACHE=tmp, HNR_TAICHI_ARCH="cpu")
+        script = _COMPILE_SCRIPT.format(threads=b.threads)
+        for label in ("cold (empty offline cache)", "second process (offline cache)"):
+            res = subprocess.run(
+                [sys.executable, "-c", script], env=env, capture_output=True, text=True
+            )
+            if res.returncode != 0:
+                print(res.stderr, file=sys.stderr)
+                continue
+            times = json.loads(res.stdout.strip().splitlines()[-1])
+            b.rows.append(
+                {
+                    "op": "compile",
+                    "workload": "first call of each op",
+                    "method": label,
+                    **times,
+                    "versions": b.versions,
+                }
+            )
+            print(
+                f"compile {label}: " + ", ".join(f"{k} {v:.2f}" for k, v in times.items()),
+                flush=True,
+            )
+
+
+def _atomic_json(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(rows, indent=1))
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hnr-bench", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--quick", action="store_true", help="small sizes, few repeats (about a minute)"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs/bench_kernels.json"), help="JSON rows"
+    )
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads for every method")
+    parser.add_argument("--repeats", type=int, default=None, help="timed repeats per row")
+    parser.add_argument(
+        "--only",
+        choices=["knn", "composite", "sparse", "compile"],
+        action="append",
+        help="run only these parts (repeatable)",
+    )
+    args = parser.parse_args(argv)
+    if args.threads < 1:
+        parser.error(f"--threads: expected an int >= 1, got {args.threads}")
+    os.environ.setdefault("HNR_TAICHI_ARCH", "cpu")
+    torch.set_num_threads(args.threads)
+    os.environ["OMP_NUM_THREADS"] = str(args.threads)
+    import hnr_taichi as ht
+    from hnr_taichi import workloads
+
+    ht.init("cpu")
+    repeats = args.repeats or (3 if args.quick else 9)
+    b = Bench(repeats, args.threads)
+    parts = set(args.only or ["knn", "composite", "sparse", "compile"])
+    print(
+        f"hnr-bench: cpu, {args.threads} threads, {repeats} repeats, quick={args.quick}", flush=True
+    )
+    if "knn" in parts:
+        o12, d12 = workloads.panorama_rays(n_views=12, grid=7)
+        q_feat = _ray_queries(o12, d12, 256)
+        sizes = [10_000] if args.quick else [10_000, 100_000]
+        for n in sizes:
+            pts = workloads.indoor_cloud(n, seed=0)
+            bench_knn(
+                b,
+                f"feature cloud {n // 1000}k",
+                pts,
+                q_feat,
+                4,
+                1.0,
+                cell=1.0,
+                peers=True,
+                sklearn_peer=not args.quick,
+                ref_subset=512 if args.quick else 2048,
+            )
+        n_rgb = 100_000 if args.quick else 1_000_000
+        n_rays = 512 if args.quick else 4096
+        o, d = workloads.random_rays(n_rays, seed=1)
+        bench_knn(
+            b,
+            f"RGB cloud {n_rgb // 1000}k",
+            workloads.indoor_cloud(n_rgb, seed=2),
+            _ray_queries(o, d, 256),
+            16,
+            0.2,
+            cell=0.2,
+            peers=True,
+            sklearn_peer=False,
+            ref_subset=256 if args.quick else 1024,
+        )
+    if "composite" in parts:
+        bench_composite(b, 512 if args.quick else 4096, 256, 3)
+    if "sparse" in parts:
+        from hnr_taichi.clip import bf16_supported
+
+        dtype = torch.bfloat16 if bf16_supported() else torch.float32
+        bench_sparse(b, workloads.indoor_cloud(10_000 if args.quick else 100_000, seed=0), dtype)
+    if "compile" in parts:
+        bench_compile(b)
+    _atomic_json(args.out, b.rows)
+    print(f"wrote {len(b.rows)} rows to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,184 @@
+"""Volume-rendering compositing kernels and their autograd bridge (private).
+
+Per ray r with samples i = s0 .. s1 - 1 (packed, contiguous):
+    T_i = exp(-sum_{j<i} sigma_j delta_j),  w_i = T_i (1 - exp(-sigma_i delta_i)),
+    value_r = sum_i w_i v_i,  opacity_r = sum_i w_i,  depth_r = sum_i w_i t_i.
+Backward (one thread per ray, reverse loop with running suffix sums), with
+g_i = dL/dw_i + v_i . dL/dvalue_r + t_i dL/ddepth_r + dL/dopacity_r:
+    dL/dsigma_i = delta_i ((T_i - w_i) g_i - sum_{j>i} w_j g_j - sum_{j>i} T_j dL/dT_j)
+    dL/dv_i = w_i dL/dvalue_r
+"""
+
+import functools
+
+import taichi as ti
+import torch
+
+from ._runtime import ensure_init
+
+_TI_DTYPES = {torch.float32: ti.f32, torch.float64: ti.f64}
+
+
+@functools.cache
+def _kernels(dtype: torch.dtype):
+    ensure_init()
+    dt = _TI_DTYPES[dtype]
+
+    @ti.kernel
+    def _composite_fwd(
+        sigmas: ti.types.ndarray(dtype=dt, ndim=1),
+        values: ti.types.ndarray(dtype=dt, ndim=2),
+        deltas: ti.types.ndarray(dtype=dt, ndim=1),
+        t: ti.types.ndarray(dtype=dt, ndim=1),
+        offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        has_t: ti.i32,
+        out_values: ti.types.ndarray(dtype=dt, ndim=2),
+        weights: ti.types.ndarray(dtype=dt, ndim=1),
+        trans: ti.types.ndarray(dtype=dt, ndim=1),
+        opacity: ti.types.ndarray(dtype=dt, ndim=1),
+        depth: ti.types.ndarray(dtype=dt, ndim=1),
+    ):
+        n_c = values.shape[1]
+        for r in range(out_values.shape[0]):
+            s0 = offsets[r]
+            s1 = offsets[r + 1]
+            for c in range(n_c):
+                out_values[r, c] = ti.cast(0.0, dt)
+            acc = ti.cast(0.0, dt)
+            op = ti.cast(0.0, dt)
+            dep = ti.cast(0.0, dt)
+            for i in range(s0, s1):
+                sd = sigmas[i] * deltas[i]
+                t_i = ti.exp(-acc)
+                w = t_i * (ti.cast(1.0, dt) - ti.exp(-sd))
+                trans[i] = t_i
+                weights[i] = w
+                for c in range(n_c):
+                    out_values[r, c] += w * values[i, c]
+                op += w
+                if has_t != 0:
+                    dep += w * t[i]
+                acc += sd
+            opacity[r] = op
+            depth[r] = dep
+
+    @ti.kernel
+    def _composite_bwd(
+        sigmas: ti.types.ndarray(dtype=dt, ndim=1),
+        values: ti.types.ndarray(dtype=dt, ndim=2),
+        deltas: ti.types.ndarray(dtype=dt, ndim=1),
+        t: ti.types.ndarray(dtype=dt, ndim=1),
+        offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        has_t: ti.i32,
+        weights: ti.types.ndarray(dtype=dt, ndim=1),
+        trans: ti.types.ndarray(dtype=dt, ndim=1),
+        g_values: ti.types.ndarray(dtype=dt, ndim=2),
+        g_weights: ti.types.ndarray(dtype=dt, ndim=1),
+        g_trans: ti.types.ndarray(dtype=dt, ndim=1),
+        g_opacity: ti.types.ndarray(dtype=dt, ndim=1),
+        g_depth: ti.types.ndarray(dtype=dt, ndim=1),
+        d_sigmas: ti.types.ndarray(dtype=dt, ndim=1),
+        d_values: ti.types.ndarray(dtype=dt, ndim=2),
+    ):
+        n_c = values.shape[1]
+        for r in range(g_values.shape[0]):
+            s0 = offsets[r]
+            s1 = offsets[r + 1]
+            suffix_w = ti.cast(0.0, dt)
+            suffix_t = ti.cast(0.0, dt)
+            for j in range(s1 - s0):
+                i = s1 - 1 - j
+                w = weights[i]
+                g = g_weights[i] + g_opacity[r]
+                if has_t != 0:
+                    g += t[i] * g_depth[r]
+                for c in range(n_c):
+                    g += values[i, c] * g_values[r, c]
+                    d_values[i, c] = w * g_values[r, c]
+                d_sigmas[i] = deltas[i] * ((trans[i] - w) * g - suffix_w - suffix_t)
+                suffix_w += w * g
+                suffix_t += trans[i] * g_trans[i]
+
+    return _composite_fwd, _composite_bwd
+
+
+def _zeros_if_none(g: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+    if g is None:
+        return torch.zeros_like(like)
+    return g.detach().contiguous()
+
+
+class _CompositeFunction(torch.autograd.Function):
+    """Packed compositing; differentiable w.r.t. sigmas and values."""
+
+    @staticmethod
+    def forward(ctx, sigmas, values, deltas, t, offsets, has_t: bool):
+        n_rays = offsets.shape[0] - 1
+        sig = sigmas.detach().contiguous()
+        val = values.detach().contiguous()
+        dev, dtype = sig.device, sig.dtype
+        out_values = torch.empty((n_rays, val.shape[1]), dtype=dtype, device=dev)
+        weights = torch.empty_like(sig)
+        trans = torch.empty_like(sig)
+        opacity = torch.empty((n_rays,), dtype=dtype, device=dev)
+        depth = torch.empty((n_rays,), dtype=dtype, device=dev)
+        if n_rays > 0 and sig.shape[0] > 0:
+            fwd, _ = _kernels(dtype)
+            fwd(
+                sig, val, deltas, t, offsets, int(has_t), out_values, weights, trans, opacity, depth
+            )
+        else:
+            out_values.zero_()
+            opacity.zero_()
+            depth.zero_()
+        ctx.save_for_backward(sig, val, deltas, t, offsets, weights, trans)
+        ctx.has_t = has_t
+        return out_values, weights, trans, opacity, depth
+
+    @staticmethod
+    def backward(ctx, g_values, g_weights, g_trans, g_opacity, g_depth):
+        sig, val, deltas, t, offsets, weights, trans = (x.detach() for x in ctx.saved_tensors)
+        n_rays = offsets.shape[0] - 1
+        d_sigmas = torch.zeros_like(sig)
+        d_values = torch.zeros_like(val)
+        if n_rays > 0 and sig.shape[0] > 0:
+            _, bwd = _kernels(sig.dtype)
+            g_val = (
+                torch.zeros((n_rays, val.shape[1]), dtype=sig.dtype, device=sig.device)
+                if g_values is None
+                else g_values.detach().contiguous()
+            )
+            op_like = torch.empty((n_rays,), dtype=sig.dtype, device=sig.device)
+            bwd(
+                sig,
+                val,
+                deltas,
+                t,
+                offsets,
+                int(ctx.has_t),
+                weights,
+                trans,
+                g_val,
+                _zeros_if_none(g_weights, sig),
+                _zeros_if_none(g_trans, sig),
+                _zeros_if_none(g_opacity, op_like),
+                _zeros_if_none(g_depth, op_like),
+                d_sigmas,
+                d_values,
+            )
+        return d_sigmas, d_values, None, None, None, None
+
+
+def composite_packed(
+    sigmas: torch.Tensor,
+    values: torch.Tensor,
+    deltas: torch.Tensor,
+    t: torch.Tensor | None,
+    offsets: torch.Tensor,
+):
+    """Run the bridge. ``offsets [n_rays + 1]`` int32 gives each ray's sample range."""
+    has_t = t is not None
+    t_arg = t.detach().contiguous() if has_t else deltas.new_zeros((1,))
+    return _CompositeFunction.apply(
+        sigmas, values, deltas.detach().contiguous(), t_arg, offsets.contiguous(), has_t
+    )

@@ -1,0 +1,359 @@
+"""Spatial-hash neighbour kernels (private).
+
+The grid is built in torch (cell keys, a stable key sort and per-slot counts: a counting sort
+whose output order is deterministic); the queries run as Taichi kernels over ndarrays.
+
+Hash of an integer cell (ix, iy, iz): ``((ix * P1) ^ (iy * P2) ^ (iz * P3)) & (table_size - 1)``
+in 64-bit two's complement arithmetic, identical in torch and in the kernels.
+"""
+
+import functools
+
+import taichi as ti
+import torch
+
+from ._runtime import ensure_init
+
+P1 = 73856093
+P2 = 19349663
+P3 = 83492791
+
+_TI_DTYPES = {torch.float32: ti.f32, torch.float64: ti.f64}
+
+
+def hash_cells(cells: torch.Tensor, table_size: int) -> torch.Tensor:
+    """Hash integer cells ``[n, 3]`` (int64) into slots ``[n]`` (int64) of a power-of-two table."""
+    h = (cells[:, 0] * P1) ^ (cells[:, 1] * P2) ^ (cells[:, 2] * P3)
+    return h & (table_size - 1)
+
+
+@ti.func
+def _hash(ix: ti.i64, iy: ti.i64, iz: ti.i64, mask: ti.i64) -> ti.i64:
+    return ((ix * P1) ^ (iy * P2) ^ (iz * P3)) & mask
+
+
+@functools.cache
+def _knn_kernel(dtype: torch.dtype, k: int):
+    """Kernel factory: exact k nearest within radius, sorted by (distance, index)."""
+    ensure_init()
+    dt = _TI_DTYPES[dtype]
+
+    @ti.func
+    def _better(d: dt, i: ti.i64, d2: dt, i2: ti.i64) -> ti.i32:
+        return (d < d2) or (d == d2 and i < i2)
+
+    @ti.func
+    def _box_gap2(
+        lo_x: dt, lo_y: dt, lo_z: dt, hi_x: dt, hi_y: dt, hi_z: dt, px: dt, py: dt, pz: dt
+    ) -> dt:
+        # exact lower bound on the computed distance of any point inside the box: rounding is
+        # monotonic, so it never exceeds a contained point's dx*dx + dy*dy + dz*dz
+        gx = ti.max(lo_x - px, px - hi_x, 0.0)
+        gy = ti.max(lo_y - py, py - hi_y, 0.0)
+        gz = ti.max(lo_z - pz, pz - hi_z, 0.0)
+        return gx * gx + gy * gy + gz * gz
+
+    @ti.func
+    def _cell_gap2(
+        sx: ti.i32, sy: ti.i32, sz: ti.i32, ox: dt, oy: dt, oz: dt, cell: dt, tol: dt
+    ) -> dt:
+        # squared distance from a query at offset (ox, oy, oz) in its cell to the cell at
+        # stencil offset (sx, sy, sz), shrunk by tol (a conservative lower bound)
+        gx = ti.cast(0.0, dt)
+        gy = ti.cast(0.0, dt)
+        gz = ti.cast(0.0, dt)
+        if sx > 0:
+            gx = ti.cast(sx, dt) * cell - ox
+        elif sx < 0:
+            gx = ox - ti.cast(sx + 1, dt) * cell
+        if sy > 0:
+            gy = ti.cast(sy, dt) * cell - oy
+        elif sy < 0:
+            gy = oy - ti.cast(sy + 1, dt) * cell
+        if sz > 0:
+            gz = ti.cast(sz, dt) * cell - oz
+        elif sz < 0:
+            gz = oz - ti.cast(sz + 1, dt) * cell
+        gx = ti.max(gx - tol, 0.0)
+        gy = ti.max(gy - tol, 0.0)
+        gz = ti.max(gz - tol, 0.0)
+        return gx * gx + gy * gy + gz * gz
+
+    @ti.kernel
+    def _radius_knn_fwd(
+        queries: ti.types.ndarray(dtype=dt, ndim=2),
+        points: ti.types.ndarray(dtype=dt, ndim=2),
+        order: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        cell_size: dt,
+        r2: dt,
+        mask: ti.i64,
+        out_idx: ti.types.ndarray(dtype=ti.i64, ndim=2),
+        out_dist2: ti.types.ndarray(dtype=dt, ndim=2),
+        out_count: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    ):
+        inf = ti.cast(ti.math.inf, dt)
+        for q in range(queries.shape[0]):
+            px = queries[q, 0]
+            py = queries[q, 1]
+            pz = queries[q, 2]
+            fx = ti.floor(px / cell_size)
+            fy = ti.floor(py / cell_size)
+            fz = ti.floor(pz / cell_size)
+            cx = ti.cast(fx, ti.i64)
+            cy = ti.cast(fy, ti.i64)
+            cz = ti.cast(fz, ti.i64)
+            # the query's offset inside its cell, for a memory-free bound on each stencil cell;
+            # tol covers the rounding of point-to-cell assignment
+            ox = px - fx * cell_size
+            oy = py - fy * cell_size
+            oz = pz - fz * cell_size
+            tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
+            # with the 27-cell stencil, only neighbours flagged as occupied are visited
+            nmask = -1
+            if stencil.shape[0] == 27:
+                nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
+            bd = ti.Vector([inf] * k, dt=dt)
+            bi = ti.Vector([-1] * k, dt=ti.i64)
+            for s in range(stencil.shape[0]):
+                sx = stencil[s, 0]
+                sy = stencil[s, 1]
+                sz = stencil[s, 2]
+                glb = _cell_gap2(sx, sy, sz, ox, oy, oz, cell_size, tol)
+                c0 = 0
+                c1 = 0
+                slot = ti.cast(0, ti.i64)
+                if (nmask >> s) & 1 != 0 and glb <= r2 and glb <= bd[k - 1]:
+                    slot = _hash(cx + sx, cy + sy, cz + sz, mask)
+                    c0 = chunk_first[slot]
+                    c1 = chunk_first[slot + 1]
+                if c1 > c0:
+                    lb = _box_gap2(
+                        cell_lo[slot, 0],
+                        cell_lo[slot, 1],
+                        cell_lo[slot, 2],
+                        cell_hi[slot, 0],
+                        cell_hi[slot, 1],
+                        cell_hi[slot, 2],
+                        px,
+                        py,
+                        pz,
+                    )
+                    if lb <= r2 and lb <= bd[k - 1]:
+                        for c in range(c0, c1):
+                            lbc = _box_gap2(
+                                chunk_lo[c, 0],
+                                chunk_lo[c, 1],
+                                chunk_lo[c, 2],
+                                chunk_hi[c, 0],
+                                chunk_hi[c, 1],
+                                chunk_hi[c, 2],
+                                px,
+                                py,
+                                pz,
+                            )
+                            if lbc <= r2 and lbc <= bd[k - 1]:
+                                for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
+                                    dx = points[j, 0] - px
+                                    dy = points[j, 1] - py
+                                    dz = points[j, 2] - pz
+                                    d = dx * dx + dy * dy + dz * dz
+                                    if d <= r2:
+                                        i = order[j]
+                                        if _better(d, i, bd[k - 1], bi[k - 1]):
+                                            # a hash collision can bring a slot twice
+                                            dup = 0
+                                            for m in ti.static(range(k)):
+                                                if bi[m] == i:
+                                                    dup = 1
+                                            if dup == 0:
+                                                bd[k - 1] = d
+                                                bi[k - 1] = i
+                                                for m in ti.static(range(k - 1, 0, -1)):
+                                                    if _better(bd[m], bi[m], bd[m - 1], bi[m - 1]):
+                                                        td = bd[m]
+                                                        bd[m] = bd[m - 1]
+                                                        bd[m - 1] = td
+                                                        t_i = bi[m]
+                                                        bi[m] = bi[m - 1]
+                                                        bi[m - 1] = t_i
+            c = 0
+            for m in ti.static(range(k)):
+                out_idx[q, m] = bi[m]
+                out_dist2[q, m] = bd[m]
+                if bi[m] >= 0:
+                    c += 1
+            out_count[q] = c
+
+    return _radius_knn_fwd
+
+
+@functools.cache
+def _occupied_kernel(dtype: torch.dtype):
+    """Kernel factory: for each query, 1 if some point lies within the radius, else 0."""
+    ensure_init()
+    dt = _TI_DTYPES[dtype]
+
+    @ti.func
+    def _box_gap2(
+        lo_x: dt, lo_y: dt, lo_z: dt, hi_x: dt, hi_y: dt, hi_z: dt, px: dt, py: dt, pz: dt
+    ) -> dt:
+        gx = ti.max(lo_x - px, px - hi_x, 0.0)
+        gy = ti.max(lo_y - py, py - hi_y, 0.0)
+        gz = ti.max(lo_z - pz, pz - hi_z, 0.0)
+        return gx * gx + gy * gy + gz * gz
+
+    @ti.func
+    def _cell_gap2(
+        sx: ti.i32, sy: ti.i32, sz: ti.i32, ox: dt, oy: dt, oz: dt, cell: dt, tol: dt
+    ) -> dt:
+        # squared distance from a query at offset (ox, oy, oz) in its cell to the cell at
+        # stencil offset (sx, sy, sz), shrunk by tol (a conservative lower bound)
+        gx = ti.cast(0.0, dt)
+        gy = ti.cast(0.0, dt)
+        gz = ti.cast(0.0, dt)
+        if sx > 0:
+            gx = ti.cast(sx, dt) * cell - ox
+        elif sx < 0:
+            gx = ox - ti.cast(sx + 1, dt) * cell
+        if sy > 0:
+            gy = ti.cast(sy, dt) * cell - oy
+        elif sy < 0:
+            gy = oy - ti.cast(sy + 1, dt) * cell
+        if sz > 0:
+            gz = ti.cast(sz, dt) * cell - oz
+        elif sz < 0:
+            gz = oz - ti.cast(sz + 1, dt) * cell
+        gx = ti.max(gx - tol, 0.0)
+        gy = ti.max(gy - tol, 0.0)
+        gz = ti.max(gz - tol, 0.0)
+        return gx * gx + gy * gy + gz * gz
+
+    @ti.kernel
+    def _sample_rays_fwd(
+        queries: ti.types.ndarray(dtype=dt, ndim=2),
+        points: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        cell_size: dt,
+        r2: dt,
+        mask: ti.i64,
+        out: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    ):
+        for q in range(queries.shape[0]):
+            px = queries[q, 0]
+            py = queries[q, 1]
+            pz = queries[q, 2]
+            fx = ti.floor(px / cell_size)
+            fy = ti.floor(py / cell_size)
+            fz = ti.floor(pz / cell_size)
+            cx = ti.cast(fx, ti.i64)
+            cy = ti.cast(fy, ti.i64)
+            cz = ti.cast(fz, ti.i64)
+            # the query's offset inside its cell, for a memory-free bound on each stencil cell;
+            # tol covers the rounding of point-to-cell assignment
+            ox = px - fx * cell_size
+            oy = py - fy * cell_size
+            oz = pz - fz * cell_size
+            tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
+            # with the 27-cell stencil, only neighbours flagged as occupied are visited
+            nmask = -1
+            if stencil.shape[0] == 27:
+                nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
+            found = 0
+            for s in range(stencil.shape[0]):
+                sx = stencil[s, 0]
+                sy = stencil[s, 1]
+                sz = stencil[s, 2]
+                glb = _cell_gap2(sx, sy, sz, ox, oy, oz, cell_size, tol)
+                c0 = 0
+                c1 = 0
+                slot = ti.cast(0, ti.i64)
+                if (nmask >> s) & 1 != 0 and glb <= r2:
+                    slot = _hash(cx + sx, cy + sy, cz + sz, mask)
+                    c0 = chunk_first[slot]
+                    c1 = chunk_first[slot + 1]
+                if c1 > c0:
+                    lb = _box_gap2(
+                        cell_lo[slot, 0],
+                        cell_lo[slot, 1],
+                        cell_lo[slot, 2],
+                        cell_hi[slot, 0],
+                        cell_hi[slot, 1],
+                        cell_hi[slot, 2],
+                        px,
+                        py,
+                        pz,
+                    )
+                    if lb <= r2:
+                        for c in range(c0, c1):
+                            lbc = _box_gap2(
+                                chunk_lo[c, 0],
+                                chunk_lo[c, 1],
+                                chunk_lo[c, 2],
+                                chunk_hi[c, 0],
+                                chunk_hi[c, 1],
+                                chunk_hi[c, 2],
+                                px,
+                                py,
+                                pz,
+                            )
+                            if lbc <= r2:
+                                for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
+                                    dx = points[j, 0] - px
+                                    dy = points[j, 1] - py
+                                    dz = points[j, 2] - pz
+                                    if dx * dx + dy * dy + dz * dz <= r2:
+                                        found = 1
+                                        break
+                            if found == 1:
+                                break
+                if found == 1:
+                    break
+            out[q] = ti.cast(found, ti.u8)
+
+    return _sample_rays_fwd
+
+
+def knn_query(queries, points, order, *grid_arrays, cell_size, radius, table_size, k):
+    """Run the k-nearest kernel; returns (idx, squared distances, counts)."""
+    n = queries.shape[0]
+    dev = queries.device
+    out_idx = torch.empty((n, k), dtype=torch.int64, device=dev)
+    out_dist2 = torch.empty((n, k), dtype=queries.dtype, device=dev)
+    out_count = torch.empty((n,), dtype=torch.int64, device=dev)
+    _knn_kernel(queries.dtype, k)(
+        queries,
+        points,
+        order,
+        *grid_arrays,
+        cell_size,
+        radius * radius,
+        table_size - 1,
+        out_idx,
+        out_dist2,
+        out_count,
+    )
+    return out_idx, out_dist2, out_count
+
+
+def any_within(queries, points, *grid_arrays, cell_size, radius, table_size):
+    """``[n_queries]`` uint8 mask: 1 where some point lies within ``radius`` of the query."""
+    out = torch.empty((queries.shape[0],), dtype=torch.uint8, device=queries.device)
+    _occupied_kernel(queries.dtype)(
+        queries, points, *grid_arrays, cell_size, radius * radius, table_size - 1, out
+    )
+    return out

@@ -1,0 +1,321 @@
+"""Spatial-hash grid and exact radius-limited k-nearest-neighbour search."""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+from typing import NamedTuple
+
+import torch
+
+from . import _checks
+
+logger = logging.getLogger(__name__)
+
+MAX_K = 64
+CHUNK = 8  # points per culling chunk
+_SUB = 8  # sub-grid per cell axis for the in-cell Morton order
+# |coordinate / cell_size| must stay well inside int64 hashing and float precision
+_MAX_CELL_COORD = 2.0**40
+
+
+class HashGrid(NamedTuple):
+    """A spatial hash of a point cloud, built by :func:`build_hash_grid`.
+
+    Fields:
+        points: ``[n_points, 3]`` the cloud, in its original order.
+        sorted_points: ``[n_points, 3]`` the cloud ordered by hash slot (contiguous per slot).
+        order: ``[n_points]`` int64, original index of each sorted point.
+        cell_start: ``[table_size]`` int32, first sorted position of each slot.
+        cell_count: ``[table_size]`` int32, number of points in each slot.
+        cell_lo, cell_hi: ``[table_size, 3]`` bounding box of each slot's points (queries skip
+            slots whose box is farther than the radius or the current k-th distance).
+        chunk_first: ``[table_size + 1]`` int32, each slot's chunks are
+            ``chunk_first[s] .. chunk_first[s + 1] - 1``; a chunk is at most ``CHUNK``
+            consecutive sorted points, Morton-ordered within the cell.
+        chunk_offsets: ``[n_chunks + 1]`` int32, sorted-point range of each chunk.
+        chunk_lo, chunk_hi: ``[n_chunks, 3]`` bounding box of each chunk (a second culling
+            level inside a cell).
+        neighbor_mask: ``[table_size]`` int32; bit s of a slot is set when some cell hashing
+            to that slot has an occupied neighbour at offset ``stencil(1)[s]`` (a superset
+            under collisions, so skipping unset bits is exact). Used when radius <= cell_size.
+        cell_size: edge of a cubic cell, metres.
+        table_size: number of hash slots (a power of two).
+    """
+
+    points: torch.Tensor
+    sorted_points: torch.Tensor
+    order: torch.Tensor
+    cell_start: torch.Tensor
+    cell_count: torch.Tensor
+    cell_lo: torch.Tensor
+    cell_hi: torch.Tensor
+    chunk_first: torch.Tensor
+    chunk_offsets: torch.Tensor
+    chunk_lo: torch.Tensor
+    chunk_hi: torch.Tensor
+    neighbor_mask: torch.Tensor
+    cell_size: float
+    table_size: int
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])
+
+
+class Neighbors(NamedTuple):
+    """Result of :func:`radius_knn`.
+
+    Fields:
+        idx: ``[n_queries, k]`` int64 indices into the cloud, sorted by (distance, index);
+            -1 where fewer than k points lie within the radius.
+        dist: ``[n_queries, k]`` Euclidean distances; inf where idx is -1.
+        counts: ``[n_queries]`` int64 number of valid neighbours (<= k).
+    """
+
+    idx: torch.Tensor
+    dist: torch.Tensor
+    counts: torch.Tensor
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(4, (n - 1).bit_length())
+
+
+def _cells(points: torch.Tensor, cell_size: float) -> torch.Tensor:
+    return torch.floor(points / cell_size).to(torch.int64)
+
+
+def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
+    """Build a spatial hash of ``points [n_points, 3]`` with cubic cells of ``cell_size``.
+
+    Points are bucketed by integer cell, the cells hashed into a power-of-two table, and a
+    counting sort (per-slot counts, exclusive prefix sum, stable key order) makes each slot's
+    points contiguous. The result is deterministic: same input, same grid, any thread count.
+    Queries are exact for any radius; a cell size near the query radius is fastest.
+
+    Example:
+        >>> grid = build_hash_grid(torch.rand(1000, 3), cell_size=0.1)
+    """
+    from ..kernels.neighbors import hash_cells
+
+    _checks.tensor("points", points, ndim=2, last=3, shape_doc="[n_points, 3]", finite=True)
+    cell = _checks.positive_float("cell_size", cell_size)
+    pts = points.detach().contiguous()
+    n = pts.shape[0]
+    if n > 0:
+        extent = float(pts.abs().max()) / cell
+        if extent >= _MAX_CELL_COORD:
+            raise ValueError(
+                f"points: coordinates up to {extent * cell:.3g} are too large for cell_size "
+                f"{cell} (|coordinate / cell_size| must be < 2**40)"
+            )
+    cells = _cells(pts, cell)
+    # size the table by the occupied cells (about 2 slots per cell), not by the points: a
+    # small table stays in cache. The occupied count comes from a first, larger hashing.
+    wide = hash_cells(cells, _next_pow2(2 * n))
+    occupied = int(torch.count_nonzero(torch.bincount(wide))) if n > 0 else 0
+    table_size = _next_pow2(2 * occupied)
+    slots = hash_cells(cells, table_size)
+    # within a slot, order points along a Morton curve of an 8^3 sub-grid of the cell, so
+    # that fixed-size chunks of consecutive points are spatially compact
+    sub = ((pts / cell - cells.to(pts.dtype)) * _SUB).to(torch.int64).clamp_(0, _SUB - 1)
+    key = slots * (_SUB**3) + _morton3(sub)
+    order = torch.argsort(key, stable=True)
+    sorted_points = pts[order].contiguous()
+    sorted_slots = slots[order]
+    cell_count = torch.bincount(slots, minlength=table_size)
+    cell_start = torch.cumsum(cell_count, 0) - cell_count
+    # chunks of at most CHUNK points per slot, each with its bounding box
+    slot_chunks = (cell_count + CHUNK - 1) // CHUNK
+    chunk_first = torch.zeros(table_size + 1, dtype=torch.int64, device=pts.device)
+    chunk_first[1:] = torch.cumsum(slot_chunks, 0)
+    n_chunks = int(chunk_first[-1])
+    pos = torch.arange(n, device=pts.device) - cell_start[sorted_slots]
+    chunk_of = chunk_first[sorted_slots] + pos // CHUNK
+    chunk_offsets = torch.searchsorted(chunk_of, torch.arange(n_chunks + 1, device=pts.device))
+    cell_lo, cell_hi = _boxes(sorted_points, sorted_slots, table_size)
+    neighbor_mask = _neighbor_masks(cells[order], table_size)
+    chunk_lo, chunk_hi = _boxes(sorted_points, chunk_of, n_chunks)
+    i32 = torch.int32
+    return HashGrid(
+        points=pts,
+        sorted_points=sorted_points,
+        order=order.contiguous(),
+        cell_start=cell_start.to(i32).contiguous(),
+        cell_count=cell_count.to(i32).contiguous(),
+        cell_lo=cell_lo,
+        cell_hi=cell_hi,
+        chunk_first=chunk_first.to(i32).contiguous(),
+        chunk_offsets=chunk_offsets.to(i32).contiguous(),
+        chunk_lo=chunk_lo,
+        chunk_hi=chunk_hi,
+        neighbor_mask=neighbor_mask,
+        cell_size=cell,
+        table_size=table_size,
+    )
+
+
+def _neighbor_masks(sorted_cells: torch.Tensor, table_size: int) -> torch.Tensor:
+    """Per slot, a 27-bit mask of the 3 x 3 x 3 neighbours that hold points.
+
+    ``sorted_cells [n_points, 3]`` are the points' cells in sorted (slot) order, so runs of one
+    cell are consecutive; a cell split by a colliding one appears twice, which is harmless.
+    """
+    from ..kernels.neighbors import hash_cells
+
+    if sorted_cells.shape[0] == 0:
+        return torch.zeros(table_size, dtype=torch.int32, device=sorted_cells.device)
+    change = torch.ones(sorted_cells.shape[0], dtype=torch.bool, device=sorted_cells.device)
+    change[1:] = (sorted_cells[1:] != sorted_cells[:-1]).any(1)
+    occ = sorted_cells[change]
+    offsets = _stencil_cpu(1).to(sorted_cells.device, torch.int64)  # [27, 3], fixed order
+    # the query cell c = occupied - offset sees an occupied neighbour at offset s
+    query_cells = (occ[None, :, :] - offsets[:, None, :]).reshape(-1, 3)
+    slots = hash_cells(query_cells, table_size).reshape(27, -1)
+    flags = torch.zeros(table_size * 27, dtype=torch.bool, device=sorted_cells.device)
+    s_idx = torch.arange(27, device=sorted_cells.device)[:, None]
+    flags[(slots * 27 + s_idx).reshape(-1)] = True
+    bits = torch.tensor([1 << i for i in range(27)], dtype=torch.int64, device=sorted_cells.device)
+    return (flags.view(table_size, 27).to(torch.int64) * bits).sum(1).to(torch.int32).contiguous()
+
+
+_SPREAD3 = torch.tensor([sum(((v >> b) & 1) << (3 * b) for b in range(3)) for v in range(8)])
+
+
+def _morton3(sub: torch.Tensor) -> torch.Tensor:
+    """Interleave the bits of ``[n, 3]`` sub-cell coordinates (< 8) into one code."""
+    spread = _SPREAD3.to(sub.device)[sub]
+    return spread[:, 0] | (spread[:, 1] << 1) | (spread[:, 2] << 2)
+
+
+def _boxes(points: torch.Tensor, group: torch.Tensor, n_groups: int):
+    """Bounding boxes ``[n_groups, 3]`` (lo, hi) of points by group; empty groups get +-inf."""
+    lo = torch.full((n_groups, 3), math.inf, dtype=points.dtype, device=points.device)
+    hi = torch.full((n_groups, 3), -math.inf, dtype=points.dtype, device=points.device)
+    idx3 = group[:, None].expand(-1, 3)
+    lo.scatter_reduce_(0, idx3, points, reduce="amin")
+    hi.scatter_reduce_(0, idx3, points, reduce="amax")
+    return lo.contiguous(), hi.contiguous()
+
+
+@functools.lru_cache(maxsize=32)
+def _stencil_cpu(extent: int) -> torch.Tensor:
+    """Cell offsets within ``extent``, nearest first (by the least possible distance)."""
+    r = torch.arange(-extent, extent + 1)
+    off = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    gap = (off.abs() - 1).clamp(min=0)
+    key = (gap * gap).sum(1) * 1000 + (off * off).sum(1)
+    return off[torch.argsort(key, stable=True)].to(torch.int32).contiguous()
+
+
+def stencil(grid: HashGrid, radius: float) -> torch.Tensor:
+    """Offsets ``[n_cells, 3]`` int32 of the cells a query within ``radius`` must visit."""
+    extent = max(1, math.ceil(radius / grid.cell_size))
+    if extent > 4:
+        logger.warning(
+            "radius %.3g is %d cells of size %.3g: each query visits %d cells; "
+            "a cell size near the radius is faster",
+            radius,
+            extent,
+            grid.cell_size,
+            (2 * extent + 1) ** 3,
+        )
+    return _stencil_cpu(extent).to(grid.points.device)
+
+
+def _check_grid(grid: object) -> HashGrid:
+    if not isinstance(grid, HashGrid):
+        raise TypeError(
+            f"grid: expected a HashGrid from build_hash_grid, got {type(grid).__name__}"
+        )
+    return grid
+
+
+def _check_queries(name: str, queries: object, grid: HashGrid) -> torch.Tensor:
+    q = _checks.tensor(name, queries, ndim=2, last=3, shape_doc=f"[n_{name}, 3]", finite=True)
+    _checks.same_dtype(name, q, "the grid's points", grid.points)
+    if q.numel() > 0 and float(q.abs().max()) / grid.cell_size >= _MAX_CELL_COORD:
+        raise ValueError(f"{name}: coordinates are too large for the grid's cell_size")
+    return q.detach().contiguous()
+
+
+def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> Neighbors:
+    """The ``k`` nearest points of the grid within ``radius`` of each query.
+
+    Args:
+        grid: from :func:`build_hash_grid`.
+        queries: ``[n_queries, 3]``, same dtype and device as the grid's points.
+        k: neighbours per query, 1 .. 64.
+        radius: search radius (inclusive: a point at exactly ``radius`` is a neighbour).
+
+    Returns:
+        :class:`Neighbors` (idx, dist, counts), exact: identical to brute force, sorted by
+        distance then index, missing entries idx = -1 and dist = inf. Not differentiable
+        (indices); gather the points and recompute distances where gradients are needed.
+
+    Example:
+        >>> nb = radius_knn(grid, torch.rand(10, 3), k=4, radius=0.2)
+        >>> nb.idx.shape
+        torch.Size([10, 4])
+    """
+    from ..kernels.neighbors import knn_query
+
+    g = _check_grid(grid)
+    kk = _checks.positive_int("k", k, maximum=MAX_K)
+    r = _checks.positive_float("radius", radius)
+    q = _check_queries("queries", queries, g)
+    n = q.shape[0]
+    if n == 0 or g.n_points == 0:
+        return Neighbors(
+            idx=torch.full((n, kk), -1, dtype=torch.int64, device=q.device),
+            dist=torch.full((n, kk), math.inf, dtype=q.dtype, device=q.device),
+            counts=torch.zeros((n,), dtype=torch.int64, device=q.device),
+        )
+    idx, dist2, counts = knn_query(
+        q,
+        g.sorted_points,
+        g.order,
+        g.cell_lo,
+        g.cell_hi,
+        g.chunk_first,
+        g.chunk_offsets,
+        g.chunk_lo,
+        g.chunk_hi,
+        g.neighbor_mask,
+        stencil(g, r),
+        cell_size=g.cell_size,
+        radius=r,
+        table_size=g.table_size,
+        k=kk,
+    )
+    # sqrt in torch, as the reference does, so distances match it bit for bit
+    return Neighbors(idx=idx, dist=dist2.sqrt_(), counts=counts)
+
+
+def any_within(grid: HashGrid, queries: torch.Tensor, radius: float) -> torch.Tensor:
+    """``[n_queries]`` bool: whether any point of the grid lies within ``radius`` (inclusive)."""
+    from ..kernels.neighbors import any_within as _any_within
+
+    g = _check_grid(grid)
+    r = _checks.positive_float("radius", radius)
+    q = _check_queries("queries", queries, g)
+    if q.shape[0] == 0 or g.n_points == 0:
+        return torch.zeros((q.shape[0],), dtype=torch.bool, device=q.device)
+    out = _any_within(
+        q,
+        g.sorted_points,
+        g.cell_lo,
+        g.cell_hi,
+        g.chunk_first,
+        g.chunk_offsets,
+        g.chunk_lo,
+        g.chunk_hi,
+        g.neighbor_mask,
+        stencil(g, r),
+        cell_size=g.cell_size,
+        radius=r,
+        table_size=g.table_size,
+    )
+    return out.bool()

@@ -1,0 +1,191 @@
+"""build_hash_grid and radius_knn against the brute-force reference."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+import hnr_taichi as ht
+from hnr_taichi import reference, workloads
+
+
+def _assert_same(nb, rb):
+    torch.testing.assert_close(nb.idx, rb.idx, rtol=0, atol=0)
+    torch.testing.assert_close(nb.dist, rb.dist, rtol=0, atol=0)
+    torch.testing.assert_close(nb.counts, rb.counts, rtol=0, atol=0)
+
+
+@pytest.fixture(scope="module")
+def indoor():
+    pts = workloads.indoor_cloud(20000, seed=3)
+    o, d = workloads.panorama_rays(n_views=6, grid=7)
+    t = ht.ops.sample_times(0.0, 10.0, 24, dtype=torch.float32, device=torch.device("cpu"))
+    queries = (o[:, None] + t[None, :, None] * d[:, None]).reshape(-1, 3)
+    return pts, queries
+
+
+@pytest.mark.parametrize(("k", "radius", "cell"), [(4, 1.0, 1.0), (16, 0.2, 0.2), (1, 0.5, 0.3)])
+def test_knn_indoor_matches_reference(indoor, k, radius, cell):
+    pts, queries = indoor
+    grid = ht.build_hash_grid(pts, cell)
+    nb = ht.radius_knn(grid, queries, k, radius)
+    _assert_same(nb, reference.radius_knn(pts, queries, k, radius))
+    assert nb.counts.max() >= min(k, 4)  # the workload finds neighbourhoods
+    assert (nb.counts == 0).any()  # and free-space samples with none
+
+
+def test_grid_cells_are_contiguous_and_deterministic():
+    pts = workloads.indoor_cloud(3000, seed=1)
+    grid = ht.build_hash_grid(pts, 0.5)
+    again = ht.build_hash_grid(pts, 0.5)
+    for a, b in zip(grid, again, strict=True):
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, b)
+    # each occupied cell's points sit in its slot's contiguous range
+    groups = reference.cell_groups(pts, 0.5)
+    from hnr_taichi.kernels.neighbors import hash_cells
+
+    for cell, members in list(groups.items())[:200]:
+        slot = int(hash_cells(torch.tensor([cell]), grid.table_size)[0])
+        lo = int(grid.cell_start[slot])
+        hi = lo + int(grid.cell_count[slot])
+        assert set(members) <= set(grid.order[lo:hi].tolist())
+    assert int(grid.cell_count.sum()) == pts.shape[0]
+    assert torch.equal(grid.sorted_points, pts[grid.order])
+    # chunk boxes contain their points
+    for c in range(0, grid.chunk_offsets.shape[0] - 1, 37):
+        p = grid.sorted_points[grid.chunk_offsets[c] : grid.chunk_offsets[c + 1]]
+        assert (p >= grid.chunk_lo[c]).all() and (p <= grid.chunk_hi[c]).all()
+
+
+def test_duplicates_and_points_exactly_at_radius():
+    pts = torch.tensor(
+        [[0.0, 0, 0], [0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0.0, 0, 0], [2, 0, 0]]
+    )
+    grid = ht.build_hash_grid(pts, 0.7)
+    q = torch.tensor([[0.0, 0, 0], [1.0, 0, 0]])
+    nb = ht.radius_knn(grid, q, 6, 1.0)
+    _assert_same(nb, reference.radius_knn(pts, q, 6, 1.0))
+    # duplicates ordered by index, the three at exactly 1 m included
+    assert nb.idx[0].tolist() == [0, 1, 5, 2, 3, 4]
+    assert nb.counts.tolist() == [6, 5]
+
+
+def test_k_larger_than_cloud_and_far_queries():
+    pts = torch.rand(5, 3)
+    grid = ht.build_hash_grid(pts, 0.5)
+    q = torch.tensor([[0.5, 0.5, 0.5], [1e4, -1e4, 50.0]])
+    nb = ht.radius_knn(grid, q, 10, 2.0)
+    _assert_same(nb, reference.radius_knn(pts, q, 10, 2.0))
+    assert nb.counts.tolist() == [5, 0]
+    assert (nb.idx[0, 5:] == -1).all() and torch.isinf(nb.dist[0, 5:]).all()
+    assert (nb.idx[1] == -1).all()
+
+
+def test_empty_cloud_and_empty_queries():
+    grid = ht.build_hash_grid(torch.zeros(0, 3), 1.0)
+    nb = ht.radius_knn(grid, torch.rand(3, 3), 4, 1.0)
+    assert (nb.idx == -1).all() and torch.isinf(nb.dist).all() and (nb.counts == 0).all()
+    grid = ht.build_hash_grid(torch.rand(10, 3), 1.0)
+    nb = ht.radius_knn(grid, torch.zeros(0, 3), 4, 1.0)
+    assert nb.idx.shape == (0, 4) and nb.counts.shape == (0,)
+
+
+def test_float64_and_radius_larger_than_cell():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(500, 3, generator=g, dtype=torch.float64) * 3
+    q = torch.rand(200, 3, generator=g, dtype=torch.float64) * 3
+    grid = ht.build_hash_grid(pts, 0.25)  # radius spans 3 cells each way
+    _assert_same(ht.radius_knn(grid, q, 5, 0.7), reference.radius_knn(pts, q, 5, 0.7))
+
+
+def test_negative_and_large_coordinates():
+    g = torch.Generator().manual_seed(1)
+    pts = (torch.rand(2000, 3, generator=g, dtype=torch.float64) - 0.5) * 8 + 1e5
+    q = pts[:300] + (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * 0.3
+    pts, q = -pts, -q
+    grid = ht.build_hash_grid(pts, 0.4)
+    _assert_same(ht.radius_knn(grid, q, 4, 0.4), reference.radius_knn(pts, q, 4, 0.4))
+
+
+def test_hash_collisions_do_not_duplicate_neighbours(monkeypatch):
+    # a 16-slot table for thousands of cells: slots are shared within one query's stencil
+    import hnr_taichi.ops.neighbors as nbmod
+
+    monkeypatch.setattr(nbmod, "_next_pow2", lambda n: 16)
+    g = torch.Generator().manual_seed(2)
+    pts = torch.rand(4000, 3, generator=g) * 40
+    grid = ht.build_hash_grid(pts, 0.5)
+    assert grid.table_size == 16
+    q = torch.rand(500, 3, generator=g) * 40
+    nb = ht.radius_knn(grid, q, 8, 1.4)
+    _assert_same(nb, reference.radius_knn(pts, q, 8, 1.4))
+    assert (nb.counts > 0).sum() > 50
+    for row in nb.idx:
+        r = row[row >= 0]
+        assert r.unique().numel() == r.numel()
+
+
+coords = st.floats(-3.0, 3.0, allow_nan=False, width=32)
+
+
+@st.composite
+def clouds(draw):
+    n = draw(st.integers(0, 60))
+    pts = torch.tensor(draw(st.lists(st.tuples(coords, coords, coords), min_size=n, max_size=n)))
+    pts = pts.reshape(-1, 3).float()
+    nq = draw(st.integers(1, 20))
+    q = torch.tensor(draw(st.lists(st.tuples(coords, coords, coords), min_size=nq, max_size=nq)))
+    return pts, q.reshape(-1, 3).float()
+
+
+@given(
+    clouds(),
+    st.integers(1, 8),
+    st.floats(0.05, 2.0),
+    st.floats(0.05, 2.0),
+    st.randoms(use_true_random=False),
+)
+def test_knn_properties(cloud, k, radius, cell, rnd):
+    pts, q = cloud
+    nb = ht.radius_knn(ht.build_hash_grid(pts, cell), q, k, radius)
+    _assert_same(nb, reference.radius_knn(pts, q, k, radius))
+    # neighbours lie within the radius, and when counts < k none is missing
+    valid = nb.idx >= 0
+    assert (nb.dist[valid] <= radius * (1 + 1e-6)).all()
+    if pts.shape[0] > 0:
+        d = torch.cdist(q.double(), pts.double())
+        within = (d <= radius * (1 - 1e-5)).sum(1)
+        short = nb.counts < k
+        assert (nb.counts[short] >= within[short]).all()
+    # invariant to the hash cell size
+    other = ht.radius_knn(ht.build_hash_grid(pts, cell * 1.7 + 0.01), q, k, radius)
+    _assert_same(other, nb)
+    # invariant to permuting the cloud (indices map through the permutation)
+    if pts.shape[0] > 0:
+        perm = list(range(pts.shape[0]))
+        rnd.shuffle(perm)
+        perm_t = torch.tensor(perm)
+        nbp = ht.radius_knn(ht.build_hash_grid(pts[perm_t], cell), q, k, radius)
+        torch.testing.assert_close(nbp.dist, nb.dist, rtol=0, atol=0)
+        mapped = torch.where(nbp.idx >= 0, perm_t[nbp.idx.clamp(min=0)], nbp.idx)
+        # equal distances may reorder under the permutation, and a tie group cut by k may
+        # keep other members: compare index sets of the groups before the last one
+        for a, b, dd, c in zip(mapped, nb.idx, nb.dist, nb.counts, strict=True):
+            if c == 0:
+                continue
+            last = dd[c - 1]
+            groups = dd[:c].unique() if c < k else dd[:c][dd[:c] < last].unique()
+            for value in groups:
+                assert sorted(a[dd == value].tolist()) == sorted(b[dd == value].tolist())
+
+
+def test_any_within_matches_counts(indoor):
+    pts, queries = indoor
+    grid = ht.build_hash_grid(pts, 1.0)
+    hit = ht.any_within(grid, queries, 1.0)
+    nb = reference.radius_knn(pts, queries, 1, 1.0)
+    assert torch.equal(hit, nb.counts > 0)
+    assert math.isclose(float(hit.float().mean()), float((nb.counts > 0).float().mean()))

@@ -1,0 +1,36 @@
+"""Episodes: R2R-CE-format episode and ground-truth files, in the project's world frame.
+
+Habitat-frame data is converted only in `vln_policy.episodes.habitat_frame`.
+"""
+
+from vln_policy.episodes.r2r import (
+    ACTIONS,
+    MAX_INSTRUCTION_WORDS,
+    Episode,
+    EpisodeFileError,
+    EpisodeFileNotFoundError,
+    EpisodeSet,
+    Goal,
+    GroundTruth,
+    GroundTruthSet,
+    read_episodes,
+    read_ground_truth,
+    write_episodes,
+    write_ground_truth,
+)
+
+__all__ = [
+    "ACTIONS",
+    "MAX_INSTRUCTION_WORDS",
+    "Episode",
+    "EpisodeFileError",
+    "EpisodeFileNotFoundError",
+    "EpisodeSet",
+    "Goal",
+    "GroundTruth",
+    "GroundTruthSet",
+    "read_episodes",
+    "read_ground_truth",
+    "write_episodes",
+    "write_ground_truth",
+]
