@@ -31,7 +31,10 @@ def _kernels(dtype: torch.dtype):
         deltas: ti.types.ndarray(dtype=dt, ndim=1),
         t: ti.types.ndarray(dtype=dt, ndim=1),
         offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        ray_indices: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        check_rays: ti.i32,
         has_t: ti.i32,
+        err: ti.types.ndarray(dtype=ti.i32, ndim=1),
         out_values: ti.types.ndarray(dtype=dt, ndim=2),
         weights: ti.types.ndarray(dtype=dt, ndim=1),
         trans: ti.types.ndarray(dtype=dt, ndim=1),
@@ -47,8 +50,18 @@ def _kernels(dtype: torch.dtype):
             acc = ti.cast(0.0, dt)
             op = ti.cast(0.0, dt)
             dep = ti.cast(0.0, dt)
+            inf = ti.cast(ti.math.inf, dt)
             for i in range(s0, s1):
-                sd = sigmas[i] * deltas[i]
+                sg = sigmas[i]
+                dl = deltas[i]
+                # input checks fused into the pass (NaN fails both comparisons)
+                if not (sg >= 0.0 and sg < inf):
+                    ti.atomic_or(err[0], 1)
+                if not (dl >= 0.0 and dl < inf):
+                    ti.atomic_or(err[0], 2)
+                if check_rays != 0 and ray_indices[i] != r:
+                    ti.atomic_or(err[0], 4)
+                sd = sg * dl
                 t_i = ti.exp(-acc)
                 w = t_i * (ti.cast(1.0, dt) - ti.exp(-sd))
                 trans[i] = t_i
@@ -112,7 +125,7 @@ class _CompositeFunction(torch.autograd.Function):
     """Packed compositing; differentiable w.r.t. sigmas and values."""
 
     @staticmethod
-    def forward(ctx, sigmas, values, deltas, t, offsets, has_t: bool):
+    def forward(ctx, sigmas, values, deltas, t, offsets, ray_indices, has_t: bool):
         n_rays = offsets.shape[0] - 1
         sig = sigmas.detach().contiguous()
         val = values.detach().contiguous()
@@ -122,11 +135,28 @@ class _CompositeFunction(torch.autograd.Function):
         trans = torch.empty_like(sig)
         opacity = torch.empty((n_rays,), dtype=dtype, device=dev)
         depth = torch.empty((n_rays,), dtype=dtype, device=dev)
+        err = torch.zeros((1,), dtype=torch.int32, device=dev)
         if n_rays > 0 and sig.shape[0] > 0:
             fwd, _ = _kernels(dtype)
+            check = ray_indices is not None
+            ri = ray_indices if check else offsets.new_zeros((1,), dtype=torch.int64)
             fwd(
-                sig, val, deltas, t, offsets, int(has_t), out_values, weights, trans, opacity, depth
+                sig,
+                val,
+                deltas,
+                t,
+                offsets,
+                ri,
+                int(check),
+                int(has_t),
+                err,
+                out_values,
+                weights,
+                trans,
+                opacity,
+                depth,
             )
+            _raise_input_errors(int(err[0]))
         else:
             out_values.zero_()
             opacity.zero_()
@@ -166,7 +196,16 @@ class _CompositeFunction(torch.autograd.Function):
                 d_sigmas,
                 d_values,
             )
-        return d_sigmas, d_values, None, None, None, None
+        return d_sigmas, d_values, None, None, None, None, None
+
+
+def _raise_input_errors(code: int) -> None:
+    if code & 1:
+        raise ValueError("sigmas: expected finite values >= 0, got a negative, NaN or inf entry")
+    if code & 2:
+        raise ValueError("deltas: expected finite values >= 0, got a negative, NaN or inf entry")
+    if code & 4:
+        raise ValueError("ray_indices: expected a non-decreasing (packed) order")
 
 
 def composite_packed(
@@ -175,10 +214,16 @@ def composite_packed(
     deltas: torch.Tensor,
     t: torch.Tensor | None,
     offsets: torch.Tensor,
+    ray_indices: torch.Tensor | None = None,
 ):
-    """Run the bridge. ``offsets [n_rays + 1]`` int32 gives each ray's sample range."""
+    """Run the bridge. ``offsets [n_rays + 1]`` int32 gives each ray's sample range.
+
+    With ``ray_indices [n_samples]`` (int64) the kernel also checks that every sample of ray
+    r has index r; it always checks that sigmas and deltas are finite and >= 0 (ValueError).
+    """
     has_t = t is not None
     t_arg = t.detach().contiguous() if has_t else deltas.new_zeros((1,))
+    ri = None if ray_indices is None else ray_indices.detach().contiguous()
     return _CompositeFunction.apply(
-        sigmas, values, deltas.detach().contiguous(), t_arg, offsets.contiguous(), has_t
+        sigmas, values, deltas.detach().contiguous(), t_arg, offsets.contiguous(), ri, has_t
     )

@@ -32,9 +32,19 @@ def tensor(
     if floating and x.dtype not in FLOAT_DTYPES:
         raise TypeError(f"{name}: expected dtype float32 or float64, got {x.dtype}")
     check_device(name, x)
-    if finite and x.numel() > 0 and not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    if finite:
+        magnitude(name, x)
     return x
+
+
+def magnitude(name: str, x: torch.Tensor) -> float:
+    """Largest absolute value (0 when empty); ValueError on NaN or inf. One pass."""
+    if x.numel() == 0:
+        return 0.0
+    m = float(x.detach().abs().amax())  # NaN propagates through amax
+    if not math.isfinite(m):
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    return m
 
 
 def same_dtype(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor) -> None:

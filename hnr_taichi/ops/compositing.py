@@ -28,23 +28,11 @@ class Composite(NamedTuple):
     depth: torch.Tensor | None
 
 
-def _check_nonneg(name: str, x: torch.Tensor) -> None:
-    if x.numel() > 0 and not bool((x.detach() >= 0).all() & torch.isfinite(x.detach()).all()):
-        raise ValueError(f"{name}: expected finite values >= 0, got a negative, NaN or inf entry")
-
-
 def _broadcast(name: str, x: torch.Tensor, shape: tuple[int, ...], doc: str) -> torch.Tensor:
     try:
         return x.expand(shape)
     except RuntimeError:
         raise ValueError(f"{name}: expected shape {doc}, got {tuple(x.shape)}") from None
-
-
-def _offsets(ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
-    counts = torch.bincount(ray_indices, minlength=n_rays)
-    offsets = torch.zeros((n_rays + 1,), dtype=torch.int32, device=ray_indices.device)
-    offsets[1:] = torch.cumsum(counts, 0)
-    return offsets
 
 
 def composite(
@@ -92,8 +80,6 @@ def composite(
         for name, x in (("values", val), ("deltas", dl), ("t", tt)):
             if x is not None:
                 _checks.same_dtype(name, x, "sigmas", sig)
-        _check_nonneg("sigmas", sig)
-        _check_nonneg("deltas", dl)
         n_r, n_s = shape
         offsets = torch.arange(n_r + 1, dtype=torch.int32, device=sig.device) * n_s
         out = composite_packed(
@@ -132,17 +118,20 @@ def composite(
         if tt.shape[0] != n:
             raise ValueError(f"t: expected shape [n_samples] = [{n}], got {tuple(tt.shape)}")
         _checks.same_dtype("t", tt, "sigmas", sig)
-    _check_nonneg("sigmas", sig)
-    _check_nonneg("deltas", dl)
-    ri = ri.detach().to(torch.int64)
-    if n > 0:
-        if int(ri.min()) < 0 or int(ri.max()) >= n_r:
+    ri = ri.detach().to(torch.int64).contiguous()
+    # ray ranges by binary search; the kernel then checks that every sample of ray r has
+    # index r, which with these end checks proves the order is packed and in range
+    offsets = torch.searchsorted(ri, torch.arange(n_r + 1, device=ri.device)).to(torch.int32)
+    if n > 0 and (
+        int(offsets[0]) != 0
+        or int(offsets[-1]) != n
+        or (n_r > 0 and not bool((offsets[1:] >= offsets[:-1]).all()))
+    ):
+        lo, hi = (int(v) for v in torch.aminmax(ri))
+        if lo < 0 or hi >= n_r:
             raise ValueError(
-                f"ray_indices: expected values in [0, n_rays = {n_r}), "
-                f"got range [{int(ri.min())}, {int(ri.max())}]"
+                f"ray_indices: expected values in [0, n_rays = {n_r}), got range [{lo}, {hi}]"
             )
-        if n > 1 and not bool((ri[1:] >= ri[:-1]).all()):
-            raise ValueError("ray_indices: expected a non-decreasing (packed) order")
-    offsets = _offsets(ri, n_r)
-    vals, w, trans, opacity, depth = composite_packed(sig, val, dl, tt, offsets)
+        raise ValueError("ray_indices: expected a non-decreasing (packed) order")
+    vals, w, trans, opacity, depth = composite_packed(sig, val, dl, tt, offsets, ri)
     return Composite(vals, w, trans, opacity, depth if t is not None else None)

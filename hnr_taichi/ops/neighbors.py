@@ -100,12 +100,12 @@ def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
     """
     from ..kernels.neighbors import hash_cells
 
-    _checks.tensor("points", points, ndim=2, last=3, shape_doc="[n_points, 3]", finite=True)
+    _checks.tensor("points", points, ndim=2, last=3, shape_doc="[n_points, 3]")
     cell = _checks.positive_float("cell_size", cell_size)
     pts = points.detach().contiguous()
     n = pts.shape[0]
     if n > 0:
-        extent = float(pts.abs().max()) / cell
+        extent = _checks.magnitude("points", pts) / cell
         if extent >= _MAX_CELL_COORD:
             raise ValueError(
                 f"points: coordinates up to {extent * cell:.3g} are too large for cell_size "
@@ -234,9 +234,9 @@ def _check_grid(grid: object) -> HashGrid:
 
 
 def _check_queries(name: str, queries: object, grid: HashGrid) -> torch.Tensor:
-    q = _checks.tensor(name, queries, ndim=2, last=3, shape_doc=f"[n_{name}, 3]", finite=True)
+    q = _checks.tensor(name, queries, ndim=2, last=3, shape_doc=f"[n_{name}, 3]")
     _checks.same_dtype(name, q, "the grid's points", grid.points)
-    if q.numel() > 0 and float(q.abs().max()) / grid.cell_size >= _MAX_CELL_COORD:
+    if _checks.magnitude(name, q) / grid.cell_size >= _MAX_CELL_COORD:
         raise ValueError(f"{name}: coordinates are too large for the grid's cell_size")
     return q.detach().contiguous()
 
