@@ -39,7 +39,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
     dt = _TI_DTYPES[dtype]
 
     @ti.func
-    def _better(d: dt, i: ti.i64, d2: dt, i2: ti.i64) -> ti.i32:
+    def _better(d: dt, i: ti.i32, d2: dt, i2: ti.i32) -> ti.i32:
         return (d < d2) or (d == d2 and i < i2)
 
     @ti.func
@@ -83,7 +83,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
     def _radius_knn_fwd(
         queries: ti.types.ndarray(dtype=dt, ndim=2),
         points: ti.types.ndarray(dtype=dt, ndim=2),
-        order: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        order: ti.types.ndarray(dtype=ti.i32, ndim=1),
         cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
         cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
         chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
@@ -95,7 +95,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
         cell_size: dt,
         r2: dt,
         mask: ti.i64,
-        out_idx: ti.types.ndarray(dtype=ti.i64, ndim=2),
+        out_idx: ti.types.ndarray(dtype=ti.i32, ndim=2),
         out_dist2: ti.types.ndarray(dtype=dt, ndim=2),
         out_count: ti.types.ndarray(dtype=ti.i64, ndim=1),
     ):
@@ -116,13 +116,27 @@ def _knn_kernel(dtype: torch.dtype, k: int):
             oy = py - fy * cell_size
             oz = pz - fz * cell_size
             tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
-            # with the 27-cell stencil, only neighbours flagged as occupied are visited
-            nmask = -1
-            if stencil.shape[0] == 27:
+            # with the 27-cell stencil, only neighbours flagged as occupied are visited, by
+            # iterating over the set bits of the cell's mask (lowest = nearest offset first)
+            n_st = stencil.shape[0]
+            use_mask = n_st == 27
+            nmask = 0
+            if use_mask:
                 nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
             bd = ti.Vector([inf] * k, dt=dt)
-            bi = ti.Vector([-1] * k, dt=ti.i64)
-            for s in range(stencil.shape[0]):
+            bi = ti.Vector([-1] * k, dt=ti.i32)
+            s = -1
+            while True:
+                if use_mask:
+                    if nmask == 0:
+                        break
+                    low = nmask & (-nmask)
+                    s = 31 - ti.math.clz(low)
+                    nmask = nmask ^ low
+                else:
+                    s += 1
+                    if s >= n_st:
+                        break
                 sx = stencil[s, 0]
                 sy = stencil[s, 1]
                 sz = stencil[s, 2]
@@ -130,7 +144,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
                 c0 = 0
                 c1 = 0
                 slot = ti.cast(0, ti.i64)
-                if (nmask >> s) & 1 != 0 and glb <= r2 and glb <= bd[k - 1]:
+                if glb <= r2 and glb <= bd[k - 1]:
                     slot = _hash(cx + sx, cy + sy, cz + sz, mask)
                     c0 = chunk_first[slot]
                     c1 = chunk_first[slot + 1]
@@ -269,12 +283,26 @@ def _occupied_kernel(dtype: torch.dtype):
             oy = py - fy * cell_size
             oz = pz - fz * cell_size
             tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
-            # with the 27-cell stencil, only neighbours flagged as occupied are visited
-            nmask = -1
-            if stencil.shape[0] == 27:
+            # with the 27-cell stencil, only neighbours flagged as occupied are visited, by
+            # iterating over the set bits of the cell's mask (lowest = nearest offset first)
+            n_st = stencil.shape[0]
+            use_mask = n_st == 27
+            nmask = 0
+            if use_mask:
                 nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
             found = 0
-            for s in range(stencil.shape[0]):
+            s = -1
+            while True:
+                if use_mask:
+                    if nmask == 0:
+                        break
+                    low = nmask & (-nmask)
+                    s = 31 - ti.math.clz(low)
+                    nmask = nmask ^ low
+                else:
+                    s += 1
+                    if s >= n_st:
+                        break
                 sx = stencil[s, 0]
                 sy = stencil[s, 1]
                 sz = stencil[s, 2]
@@ -282,7 +310,7 @@ def _occupied_kernel(dtype: torch.dtype):
                 c0 = 0
                 c1 = 0
                 slot = ti.cast(0, ti.i64)
-                if (nmask >> s) & 1 != 0 and glb <= r2:
+                if glb <= r2:
                     slot = _hash(cx + sx, cy + sy, cz + sz, mask)
                     c0 = chunk_first[slot]
                     c1 = chunk_first[slot + 1]
@@ -332,7 +360,7 @@ def knn_query(queries, points, order, *grid_arrays, cell_size, radius, table_siz
     """Run the k-nearest kernel; returns (idx, squared distances, counts)."""
     n = queries.shape[0]
     dev = queries.device
-    out_idx = torch.empty((n, k), dtype=torch.int64, device=dev)
+    out_idx = torch.empty((n, k), dtype=torch.int32, device=dev)
     out_dist2 = torch.empty((n, k), dtype=queries.dtype, device=dev)
     out_count = torch.empty((n,), dtype=torch.int64, device=dev)
     _knn_kernel(queries.dtype, k)(
@@ -347,7 +375,7 @@ def knn_query(queries, points, order, *grid_arrays, cell_size, radius, table_siz
         out_dist2,
         out_count,
     )
-    return out_idx, out_dist2, out_count
+    return out_idx.long(), out_dist2, out_count
 
 
 def any_within(queries, points, *grid_arrays, cell_size, radius, table_size):

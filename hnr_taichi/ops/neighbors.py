@@ -26,7 +26,7 @@ class HashGrid(NamedTuple):
     Fields:
         points: ``[n_points, 3]`` the cloud, in its original order.
         sorted_points: ``[n_points, 3]`` the cloud ordered by hash slot (contiguous per slot).
-        order: ``[n_points]`` int64, original index of each sorted point.
+        order: ``[n_points]`` int32, original index of each sorted point.
         cell_start: ``[table_size]`` int32, first sorted position of each slot.
         cell_count: ``[table_size]`` int32, number of points in each slot.
         cell_lo, cell_hi: ``[table_size, 3]`` bounding box of each slot's points (queries skip
@@ -142,7 +142,7 @@ def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
     return HashGrid(
         points=pts,
         sorted_points=sorted_points,
-        order=order.contiguous(),
+        order=order.to(torch.int32).contiguous(),
         cell_start=cell_start.to(i32).contiguous(),
         cell_count=cell_count.to(i32).contiguous(),
         cell_lo=cell_lo,
