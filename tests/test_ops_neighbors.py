@@ -112,9 +112,9 @@ def test_negative_and_large_coordinates():
 
 def test_hash_collisions_do_not_duplicate_neighbours(monkeypatch):
     # a 16-slot table for thousands of cells: slots are shared within one query's stencil
-    import hnr_taichi.ops.neighbors as nbmod
+    import hnr_taichi.kernels.neighbors as kmod
 
-    monkeypatch.setattr(nbmod, "_next_pow2", lambda n: 16)
+    monkeypatch.setattr(kmod, "table_size_for", lambda occupied: 16)
     g = torch.Generator().manual_seed(2)
     pts = torch.rand(4000, 3, generator=g) * 40
     grid = ht.build_hash_grid(pts, 0.5)

@@ -385,3 +385,178 @@ def any_within(queries, points, *grid_arrays, cell_size, radius, table_size):
         queries, points, *grid_arrays, cell_size, radius * radius, table_size - 1, out
     )
     return out
+
+
+@functools.cache
+def _build_kernels(dtype: torch.dtype):
+    """Kernels that build a HashGrid: cell keys, then the per-slot and per-chunk tables."""
+    ensure_init()
+    dt = _TI_DTYPES[dtype]
+
+    @ti.func
+    def _cell_of(points: ti.template(), i: ti.i32, cell_size: dt):
+        return ti.Vector(
+            [
+                ti.cast(ti.floor(points[i, 0] / cell_size), ti.i64),
+                ti.cast(ti.floor(points[i, 1] / cell_size), ti.i64),
+                ti.cast(ti.floor(points[i, 2] / cell_size), ti.i64),
+            ]
+        )
+
+    @ti.kernel
+    def _mark_cells(
+        points: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_size: dt,
+        mask: ti.i64,
+        flags: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    ):
+        for i in range(points.shape[0]):
+            c = _cell_of(points, i, cell_size)
+            flags[_hash(c[0], c[1], c[2], mask)] = ti.u8(1)
+
+    @ti.kernel
+    def _cell_keys(
+        points: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_size: dt,
+        mask: ti.i64,
+        keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    ):
+        # key = slot * 512 + Morton code of the point's cell in an 8^3 sub-grid of its cell
+        for i in range(points.shape[0]):
+            c = _cell_of(points, i, cell_size)
+            code = ti.cast(0, ti.i64)
+            for a in ti.static(range(3)):
+                f = points[i, a] / cell_size - ti.cast(c[a], dt)
+                sub = ti.min(ti.max(ti.cast(f * 8.0, ti.i64), 0), 7)
+                for bit in ti.static(range(3)):
+                    code |= ((sub >> bit) & 1) << (3 * bit + a)
+            keys[i] = _hash(c[0], c[1], c[2], mask) * 512 + code
+
+    @ti.kernel
+    def _scatter_sorted(
+        points: ti.types.ndarray(dtype=dt, ndim=2),
+        keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        order: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
+        sorted_slots: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cell_count: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    ):
+        for j in range(order.shape[0]):
+            i = ti.cast(order[j], ti.i32)
+            for a in ti.static(range(3)):
+                sorted_points[j, a] = points[i, a]
+            slot = ti.cast(keys[i] >> 9, ti.i32)
+            sorted_slots[j] = slot
+            ti.atomic_add(cell_count[slot], 1)
+
+    @ti.kernel
+    def _chunk_tables(
+        sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
+        sorted_slots: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        cell_size: dt,
+        mask: ti.i64,
+        chunk_size: ti.i32,
+        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    ):
+        # min / max / or are order-independent, so the atomics give deterministic tables
+        n = sorted_slots.shape[0]
+        for j in range(n):
+            slot = sorted_slots[j]
+            pos = j - cell_start[slot]
+            ch = chunk_first[slot] + pos // chunk_size
+            if pos % chunk_size == 0:
+                chunk_offsets[ch] = j
+            for a in ti.static(range(3)):
+                v = sorted_points[j, a]
+                ti.atomic_min(cell_lo[slot, a], v)
+                ti.atomic_max(cell_hi[slot, a], v)
+                ti.atomic_min(chunk_lo[ch, a], v)
+                ti.atomic_max(chunk_hi[ch, a], v)
+            c = _cell_of(sorted_points, j, cell_size)
+            first = pos == 0
+            if not first:
+                p = _cell_of(sorted_points, j - 1, cell_size)
+                first = p[0] != c[0] or p[1] != c[1] or p[2] != c[2]
+            if first:
+                # the cell c - offset sees an occupied neighbour at stencil offset s
+                for s in range(27):
+                    q = _hash(
+                        c[0] - stencil[s, 0], c[1] - stencil[s, 1], c[2] - stencil[s, 2], mask
+                    )
+                    ti.atomic_or(neighbor_mask[q], 1 << s)
+        chunk_offsets[chunk_offsets.shape[0] - 1] = n
+
+    return _mark_cells, _cell_keys, _scatter_sorted, _chunk_tables
+
+
+def table_size_for(occupied: int) -> int:
+    """Hash table size for ``occupied`` cells: a power of two, about 2 slots per cell (a table
+    sized by cells, not points, stays in cache)."""
+    return 1 << max(4, (2 * occupied - 1).bit_length())
+
+
+def build_tables(points: torch.Tensor, cell_size: float, chunk_size: int, stencil27: torch.Tensor):
+    """Build the grid tables for ``points [n, 3]`` (n >= 1). Returns a dict of tensors."""
+    mark, keys_k, scatter, chunks = _build_kernels(points.dtype)
+    n = points.shape[0]
+    dev = points.device
+    wide = 1 << max(4, (2 * n - 1).bit_length())  # first hashing, to count occupied cells
+    flags = torch.zeros(wide, dtype=torch.uint8, device=dev)
+    mark(points, cell_size, wide - 1, flags)
+    table_size = table_size_for(int(flags.sum()))
+    keys = torch.empty(n, dtype=torch.int64, device=dev)
+    keys_k(points, cell_size, table_size - 1, keys)
+    order = torch.argsort(keys, stable=True)
+    sorted_points = torch.empty_like(points)
+    sorted_slots = torch.empty(n, dtype=torch.int32, device=dev)
+    cell_count = torch.zeros(table_size, dtype=torch.int32, device=dev)
+    scatter(points, keys, order, sorted_points, sorted_slots, cell_count)
+    cell_start = (torch.cumsum(cell_count, 0, dtype=torch.int32) - cell_count).contiguous()
+    chunk_first = torch.zeros(table_size + 1, dtype=torch.int32, device=dev)
+    chunk_first[1:] = torch.cumsum((cell_count + chunk_size - 1) // chunk_size, 0)
+    n_chunks = int(chunk_first[-1])
+    inf = float("inf")
+    cell_lo = torch.full((table_size, 3), inf, dtype=points.dtype, device=dev)
+    cell_hi = torch.full((table_size, 3), -inf, dtype=points.dtype, device=dev)
+    chunk_lo = torch.full((n_chunks, 3), inf, dtype=points.dtype, device=dev)
+    chunk_hi = torch.full((n_chunks, 3), -inf, dtype=points.dtype, device=dev)
+    chunk_offsets = torch.empty(n_chunks + 1, dtype=torch.int32, device=dev)
+    neighbor_mask = torch.zeros(table_size, dtype=torch.int32, device=dev)
+    chunks(
+        sorted_points,
+        sorted_slots,
+        cell_start,
+        chunk_first,
+        stencil27,
+        cell_size,
+        table_size - 1,
+        chunk_size,
+        chunk_offsets,
+        cell_lo,
+        cell_hi,
+        chunk_lo,
+        chunk_hi,
+        neighbor_mask,
+    )
+    return {
+        "sorted_points": sorted_points,
+        "order": order.to(torch.int32),
+        "cell_start": cell_start,
+        "cell_count": cell_count,
+        "cell_lo": cell_lo,
+        "cell_hi": cell_hi,
+        "chunk_first": chunk_first,
+        "chunk_offsets": chunk_offsets,
+        "chunk_lo": chunk_lo,
+        "chunk_hi": chunk_hi,
+        "neighbor_mask": neighbor_mask,
+        "table_size": table_size,
+    }

@@ -15,7 +15,6 @@ logger = logging.getLogger(__name__)
 
 MAX_K = 64
 CHUNK = 8  # points per culling chunk
-_SUB = 8  # sub-grid per cell axis for the in-cell Morton order
 # |coordinate / cell_size| must stay well inside int64 hashing and float precision
 _MAX_CELL_COORD = 2.0**40
 
@@ -79,14 +78,6 @@ class Neighbors(NamedTuple):
     counts: torch.Tensor
 
 
-def _next_pow2(n: int) -> int:
-    return 1 << max(4, (n - 1).bit_length())
-
-
-def _cells(points: torch.Tensor, cell_size: float) -> torch.Tensor:
-    return torch.floor(points / cell_size).to(torch.int64)
-
-
 def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
     """Build a spatial hash of ``points [n_points, 3]`` with cubic cells of ``cell_size``.
 
@@ -98,7 +89,7 @@ def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
     Example:
         >>> grid = build_hash_grid(torch.rand(1000, 3), cell_size=0.1)
     """
-    from ..kernels.neighbors import hash_cells
+    from ..kernels.neighbors import build_tables
 
     _checks.tensor("points", points, ndim=2, last=3, shape_doc="[n_points, 3]")
     cell = _checks.positive_float("cell_size", cell_size)
@@ -111,93 +102,32 @@ def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
                 f"points: coordinates up to {extent * cell:.3g} are too large for cell_size "
                 f"{cell} (|coordinate / cell_size| must be < 2**40)"
             )
-    cells = _cells(pts, cell)
-    # size the table by the occupied cells (about 2 slots per cell), not by the points: a
-    # small table stays in cache. The occupied count comes from a first, larger hashing.
-    wide = hash_cells(cells, _next_pow2(2 * n))
-    occupied = int(torch.count_nonzero(torch.bincount(wide))) if n > 0 else 0
-    table_size = _next_pow2(2 * occupied)
-    slots = hash_cells(cells, table_size)
-    # within a slot, order points along a Morton curve of an 8^3 sub-grid of the cell, so
-    # that fixed-size chunks of consecutive points are spatially compact
-    sub = ((pts / cell - cells.to(pts.dtype)) * _SUB).to(torch.int64).clamp_(0, _SUB - 1)
-    key = slots * (_SUB**3) + _morton3(sub)
-    order = torch.argsort(key, stable=True)
-    sorted_points = pts[order].contiguous()
-    sorted_slots = slots[order]
-    cell_count = torch.bincount(slots, minlength=table_size)
-    cell_start = torch.cumsum(cell_count, 0) - cell_count
-    # chunks of at most CHUNK points per slot, each with its bounding box
-    slot_chunks = (cell_count + CHUNK - 1) // CHUNK
-    chunk_first = torch.zeros(table_size + 1, dtype=torch.int64, device=pts.device)
-    chunk_first[1:] = torch.cumsum(slot_chunks, 0)
-    n_chunks = int(chunk_first[-1])
-    pos = torch.arange(n, device=pts.device) - cell_start[sorted_slots]
-    chunk_of = chunk_first[sorted_slots] + pos // CHUNK
-    chunk_offsets = torch.searchsorted(chunk_of, torch.arange(n_chunks + 1, device=pts.device))
-    cell_lo, cell_hi = _boxes(sorted_points, sorted_slots, table_size)
-    neighbor_mask = _neighbor_masks(cells[order], table_size)
-    chunk_lo, chunk_hi = _boxes(sorted_points, chunk_of, n_chunks)
+    if n == 0:
+        return _empty_grid(pts, cell)
+    t = build_tables(pts, cell, CHUNK, _stencil_cpu(1).to(pts.device))
+    return HashGrid(points=pts, cell_size=cell, **t)
+
+
+def _empty_grid(pts: torch.Tensor, cell: float) -> HashGrid:
+    table_size = 16
+    dev = pts.device
     i32 = torch.int32
     return HashGrid(
         points=pts,
-        sorted_points=sorted_points,
-        order=order.to(torch.int32).contiguous(),
-        cell_start=cell_start.to(i32).contiguous(),
-        cell_count=cell_count.to(i32).contiguous(),
-        cell_lo=cell_lo,
-        cell_hi=cell_hi,
-        chunk_first=chunk_first.to(i32).contiguous(),
-        chunk_offsets=chunk_offsets.to(i32).contiguous(),
-        chunk_lo=chunk_lo,
-        chunk_hi=chunk_hi,
-        neighbor_mask=neighbor_mask,
+        sorted_points=pts,
+        order=torch.zeros(0, dtype=i32, device=dev),
+        cell_start=torch.zeros(table_size, dtype=i32, device=dev),
+        cell_count=torch.zeros(table_size, dtype=i32, device=dev),
+        cell_lo=torch.full((table_size, 3), math.inf, dtype=pts.dtype, device=dev),
+        cell_hi=torch.full((table_size, 3), -math.inf, dtype=pts.dtype, device=dev),
+        chunk_first=torch.zeros(table_size + 1, dtype=i32, device=dev),
+        chunk_offsets=torch.zeros(1, dtype=i32, device=dev),
+        chunk_lo=torch.zeros((0, 3), dtype=pts.dtype, device=dev),
+        chunk_hi=torch.zeros((0, 3), dtype=pts.dtype, device=dev),
+        neighbor_mask=torch.zeros(table_size, dtype=i32, device=dev),
         cell_size=cell,
         table_size=table_size,
     )
-
-
-def _neighbor_masks(sorted_cells: torch.Tensor, table_size: int) -> torch.Tensor:
-    """Per slot, a 27-bit mask of the 3 x 3 x 3 neighbours that hold points.
-
-    ``sorted_cells [n_points, 3]`` are the points' cells in sorted (slot) order, so runs of one
-    cell are consecutive; a cell split by a colliding one appears twice, which is harmless.
-    """
-    from ..kernels.neighbors import hash_cells
-
-    if sorted_cells.shape[0] == 0:
-        return torch.zeros(table_size, dtype=torch.int32, device=sorted_cells.device)
-    change = torch.ones(sorted_cells.shape[0], dtype=torch.bool, device=sorted_cells.device)
-    change[1:] = (sorted_cells[1:] != sorted_cells[:-1]).any(1)
-    occ = sorted_cells[change]
-    offsets = _stencil_cpu(1).to(sorted_cells.device, torch.int64)  # [27, 3], fixed order
-    # the query cell c = occupied - offset sees an occupied neighbour at offset s
-    query_cells = (occ[None, :, :] - offsets[:, None, :]).reshape(-1, 3)
-    slots = hash_cells(query_cells, table_size).reshape(27, -1)
-    flags = torch.zeros(table_size * 27, dtype=torch.bool, device=sorted_cells.device)
-    s_idx = torch.arange(27, device=sorted_cells.device)[:, None]
-    flags[(slots * 27 + s_idx).reshape(-1)] = True
-    bits = torch.tensor([1 << i for i in range(27)], dtype=torch.int64, device=sorted_cells.device)
-    return (flags.view(table_size, 27).to(torch.int64) * bits).sum(1).to(torch.int32).contiguous()
-
-
-_SPREAD3 = torch.tensor([sum(((v >> b) & 1) << (3 * b) for b in range(3)) for v in range(8)])
-
-
-def _morton3(sub: torch.Tensor) -> torch.Tensor:
-    """Interleave the bits of ``[n, 3]`` sub-cell coordinates (< 8) into one code."""
-    spread = _SPREAD3.to(sub.device)[sub]
-    return spread[:, 0] | (spread[:, 1] << 1) | (spread[:, 2] << 2)
-
-
-def _boxes(points: torch.Tensor, group: torch.Tensor, n_groups: int):
-    """Bounding boxes ``[n_groups, 3]`` (lo, hi) of points by group; empty groups get +-inf."""
-    lo = torch.full((n_groups, 3), math.inf, dtype=points.dtype, device=points.device)
-    hi = torch.full((n_groups, 3), -math.inf, dtype=points.dtype, device=points.device)
-    idx3 = group[:, None].expand(-1, 3)
-    lo.scatter_reduce_(0, idx3, points, reduce="amin")
-    hi.scatter_reduce_(0, idx3, points, reduce="amax")
-    return lo.contiguous(), hi.contiguous()
 
 
 @functools.lru_cache(maxsize=32)
