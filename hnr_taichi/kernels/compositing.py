@@ -17,10 +17,13 @@ import torch
 from ._runtime import ensure_init
 
 _TI_DTYPES = {torch.float32: ti.f32, torch.float64: ti.f64}
+_MAX_STATIC_CHANNELS = 8  # channel loops up to this size are unrolled
 
 
 @functools.cache
-def _kernels(dtype: torch.dtype):
+def _kernels(dtype: torch.dtype, n_static: int = 0):
+    """Kernel factory; ``n_static`` > 0 unrolls the channel loops (small c) in registers."""
+    ns = max(n_static, 1)
     ensure_init()
     dt = _TI_DTYPES[dtype]
 
@@ -45,9 +48,11 @@ def _kernels(dtype: torch.dtype):
         for r in range(out_values.shape[0]):
             s0 = offsets[r]
             s1 = offsets[r + 1]
-            for c in range(n_c):
-                out_values[r, c] = ti.cast(0.0, dt)
-            acc = ti.cast(0.0, dt)
+            acc = ti.Vector.zero(dt, ns)
+            if ti.static(n_static == 0):
+                for c in range(n_c):
+                    out_values[r, c] = ti.cast(0.0, dt)
+            trans_i = ti.cast(1.0, dt)
             op = ti.cast(0.0, dt)
             dep = ti.cast(0.0, dt)
             inf = ti.cast(ti.math.inf, dt)
@@ -61,17 +66,24 @@ def _kernels(dtype: torch.dtype):
                     ti.atomic_or(err[0], 2)
                 if check_rays != 0 and ray_indices[i] != r:
                     ti.atomic_or(err[0], 4)
-                sd = sg * dl
-                t_i = ti.exp(-acc)
-                w = t_i * (ti.cast(1.0, dt) - ti.exp(-sd))
-                trans[i] = t_i
+                # running product: T_{i+1} = T_i exp(-sigma_i delta_i), one exp per sample
+                e = ti.exp(-sg * dl)
+                w = trans_i * (ti.cast(1.0, dt) - e)
+                trans[i] = trans_i
                 weights[i] = w
-                for c in range(n_c):
-                    out_values[r, c] += w * values[i, c]
+                if ti.static(n_static > 0):
+                    for c in ti.static(range(n_static)):
+                        acc[c] += w * values[i, c]
+                else:
+                    for c in range(n_c):
+                        out_values[r, c] += w * values[i, c]
                 op += w
                 if has_t != 0:
                     dep += w * t[i]
-                acc += sd
+                trans_i *= e
+            if ti.static(n_static > 0):
+                for c in ti.static(range(n_static)):
+                    out_values[r, c] = acc[c]
             opacity[r] = op
             depth[r] = dep
 
@@ -83,6 +95,8 @@ def _kernels(dtype: torch.dtype):
         t: ti.types.ndarray(dtype=dt, ndim=1),
         offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
         has_t: ti.i32,
+        has_gw: ti.i32,
+        has_gt: ti.i32,
         weights: ti.types.ndarray(dtype=dt, ndim=1),
         trans: ti.types.ndarray(dtype=dt, ndim=1),
         g_values: ti.types.ndarray(dtype=dt, ndim=2),
@@ -99,26 +113,32 @@ def _kernels(dtype: torch.dtype):
             s1 = offsets[r + 1]
             suffix_w = ti.cast(0.0, dt)
             suffix_t = ti.cast(0.0, dt)
+            gv = ti.Vector.zero(dt, ns)
+            if ti.static(n_static > 0):
+                for c in ti.static(range(n_static)):
+                    gv[c] = g_values[r, c]
             for j in range(s1 - s0):
                 i = s1 - 1 - j
                 w = weights[i]
-                g = g_weights[i] + g_opacity[r]
+                g = g_opacity[r]
+                if has_gw != 0:
+                    g += g_weights[i]
                 if has_t != 0:
                     g += t[i] * g_depth[r]
-                for c in range(n_c):
-                    g += values[i, c] * g_values[r, c]
-                    d_values[i, c] = w * g_values[r, c]
+                if ti.static(n_static > 0):
+                    for c in ti.static(range(n_static)):
+                        g += values[i, c] * gv[c]
+                        d_values[i, c] = w * gv[c]
+                else:
+                    for c in range(n_c):
+                        g += values[i, c] * g_values[r, c]
+                        d_values[i, c] = w * g_values[r, c]
                 d_sigmas[i] = deltas[i] * ((trans[i] - w) * g - suffix_w - suffix_t)
                 suffix_w += w * g
-                suffix_t += trans[i] * g_trans[i]
+                if has_gt != 0:
+                    suffix_t += trans[i] * g_trans[i]
 
     return _composite_fwd, _composite_bwd
-
-
-def _zeros_if_none(g: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
-    if g is None:
-        return torch.zeros_like(like)
-    return g.detach().contiguous()
 
 
 class _CompositeFunction(torch.autograd.Function):
@@ -137,7 +157,7 @@ class _CompositeFunction(torch.autograd.Function):
         depth = torch.empty((n_rays,), dtype=dtype, device=dev)
         err = torch.zeros((1,), dtype=torch.int32, device=dev)
         if n_rays > 0 and sig.shape[0] > 0:
-            fwd, _ = _kernels(dtype)
+            fwd, _ = _kernels(dtype, _static_channels(val.shape[1]))
             check = ray_indices is not None
             ri = ray_indices if check else offsets.new_zeros((1,), dtype=torch.int64)
             fwd(
@@ -169,34 +189,44 @@ class _CompositeFunction(torch.autograd.Function):
     def backward(ctx, g_values, g_weights, g_trans, g_opacity, g_depth):
         sig, val, deltas, t, offsets, weights, trans = (x.detach() for x in ctx.saved_tensors)
         n_rays = offsets.shape[0] - 1
-        d_sigmas = torch.zeros_like(sig)
-        d_values = torch.zeros_like(val)
-        if n_rays > 0 and sig.shape[0] > 0:
-            _, bwd = _kernels(sig.dtype)
-            g_val = (
-                torch.zeros((n_rays, val.shape[1]), dtype=sig.dtype, device=sig.device)
-                if g_values is None
-                else g_values.detach().contiguous()
-            )
-            op_like = torch.empty((n_rays,), dtype=sig.dtype, device=sig.device)
-            bwd(
-                sig,
-                val,
-                deltas,
-                t,
-                offsets,
-                int(ctx.has_t),
-                weights,
-                trans,
-                g_val,
-                _zeros_if_none(g_weights, sig),
-                _zeros_if_none(g_trans, sig),
-                _zeros_if_none(g_opacity, op_like),
-                _zeros_if_none(g_depth, op_like),
-                d_sigmas,
-                d_values,
-            )
+        if n_rays == 0 or sig.shape[0] == 0:
+            return torch.zeros_like(sig), torch.zeros_like(val), None, None, None, None, None
+        # every sample belongs to a ray (checked in forward), so the kernel writes every entry
+        d_sigmas = torch.empty_like(sig)
+        d_values = torch.empty_like(val)
+        _, bwd = _kernels(sig.dtype, _static_channels(val.shape[1]))
+        ray_zeros = torch.zeros((n_rays,), dtype=sig.dtype, device=sig.device)
+        one = sig.new_zeros((1,))
+        bwd(
+            sig,
+            val,
+            deltas,
+            t,
+            offsets,
+            int(ctx.has_t),
+            int(g_weights is not None),
+            int(g_trans is not None),
+            weights,
+            trans,
+            _grad_or(
+                g_values, torch.zeros((n_rays, val.shape[1]), dtype=sig.dtype, device=sig.device)
+            ),
+            _grad_or(g_weights, one),
+            _grad_or(g_trans, one),
+            _grad_or(g_opacity, ray_zeros),
+            _grad_or(g_depth, ray_zeros),
+            d_sigmas,
+            d_values,
+        )
         return d_sigmas, d_values, None, None, None, None, None
+
+
+def _static_channels(c: int) -> int:
+    return c if 1 <= c <= _MAX_STATIC_CHANNELS else 0
+
+
+def _grad_or(g: torch.Tensor | None, default: torch.Tensor) -> torch.Tensor:
+    return default if g is None else g.detach().contiguous()
 
 
 def _raise_input_errors(code: int) -> None:
