@@ -449,7 +449,18 @@ def _atomic_json(path: Path, rows: list[dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hnr-bench", description=__doc__.splitlines()[0])
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if "--model" in args_in:
+        # the HNR renderer's speed per future view: its own options follow --model
+        from hnr_taichi.cli.bench_model import main as model_main
+
+        args_in.remove("--model")
+        return model_main(args_in)
+    parser = argparse.ArgumentParser(
+        prog="hnr-bench",
+        description=__doc__.splitlines()[0],
+        epilog="hnr-bench --model [options] benchmarks the HNR renderer (see --model --help).",
+    )
     parser.add_argument(
         "--quick", action="store_true", help="small sizes, few repeats (about a minute)"
     )
@@ -464,7 +475,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         help="run only these parts (repeatable)",
     )
-    args = parser.parse_args(argv)
+    args = parser.parse_args(args_in)
     if args.threads < 1:
         parser.error(f"--threads: expected an int >= 1, got {args.threads}")
     os.environ.setdefault("HNR_TAICHI_ARCH", "cpu")
