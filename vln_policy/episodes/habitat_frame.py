@@ -1,4 +1,8 @@
-"""The one place where Habitat coordinates are converted to and from the project's world frame.
+"""Habitat-frame episode fields (numpy, validated) converted to and from the world frame.
+
+The conversion itself lives in one place, :mod:`hnr_taichi.geometry`
+(``habitat_to_world_position``, ``habitat_quaternion_to_yaw`` and their inverses); this module
+validates R2R-CE fields (unit, yaw-only quaternions) and calls it.
 
 Habitat (R2R-CE files): right-handed, **y up**, the agent faces **-z** at zero rotation, and a
 heading is a quaternion ``[x, y, z, w]`` of a rotation about +y.
@@ -23,6 +27,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
+
+from hnr_taichi import geometry
 
 QUATERNION_NORM_TOLERANCE = 1e-3
 """Allowed deviation of a heading quaternion's norm from 1 (it is normalised afterwards)."""
@@ -56,7 +63,7 @@ def habitat_to_world_position(position: object) -> np.ndarray:
         ``[..., 3]`` float64 world-frame points (z up).
     """
     p = _as_positions("position", position)
-    return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
+    return geometry.habitat_to_world_position(torch.from_numpy(p)).numpy()
 
 
 def world_to_habitat_position(position: object) -> np.ndarray:
@@ -69,7 +76,7 @@ def world_to_habitat_position(position: object) -> np.ndarray:
         ``[..., 3]`` float64 habitat-frame points.
     """
     p = _as_positions("position", position)
-    return np.stack([p[..., 0], p[..., 2], -p[..., 1]], axis=-1)
+    return geometry.world_to_habitat_position(torch.from_numpy(p)).numpy()
 
 
 def _unit_quaternion(name: str, quaternion: object) -> np.ndarray:
@@ -106,8 +113,10 @@ def habitat_quaternion_to_world_yaw(quaternion: object) -> float:
         ValueError: the quaternion is not unit length (within 1e-3) or has a rotation
             component about another axis (a non-yaw rotation).
     """
-    angle = _yaw_about_axis("quaternion", quaternion, axis=1)
-    return float(wrap_angle(angle + math.pi / 2.0))
+    q = _unit_quaternion("quaternion", quaternion)
+    _yaw_about_axis("quaternion", q, axis=1)  # rejects non-yaw rotations
+    yaw = geometry.habitat_quaternion_to_yaw(torch.from_numpy(q), order="xyzw")
+    return float(wrap_angle(float(yaw)))
 
 
 def world_yaw_to_habitat_quaternion(yaw: float) -> np.ndarray:
@@ -118,8 +127,11 @@ def world_yaw_to_habitat_quaternion(yaw: float) -> np.ndarray:
     """
     if not math.isfinite(yaw):
         raise ValueError(f"yaw: expected a finite angle in radians, got {yaw!r}")
-    a = float(wrap_angle(yaw - math.pi / 2.0))
-    return np.array([0.0, math.sin(a / 2.0), 0.0, math.cos(a / 2.0)])
+    q = geometry.yaw_to_habitat_quaternion(
+        torch.tensor(float(wrap_angle(yaw)), dtype=torch.float64)
+    )
+    q = q.numpy()
+    return -q if q[3] < 0 else q  # the sign with w >= 0
 
 
 def world_quaternion_to_yaw(quaternion: object) -> float:

@@ -1,0 +1,371 @@
+"""The HNR module: render CLIP-aligned features, colour and depth of unseen future views."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+from torch import nn
+
+from .. import geometry
+from ..checkpoint import load_checkpoint, save_checkpoint
+from ..feature_cloud import FeatureCloud, RGBPointCloud
+from ..ops import HashGrid
+from .config import PRECISIONS, HNRConfig
+from .embedding import NeighborEncoder
+from .losses import hnr_losses
+from .networks import RGBDMLP, FeatureMLP, PanoramaEncoder, ViewEncoder
+from .render import (
+    PreparedCloud,
+    PreparedRGBCloud,
+    prepare_cloud,
+    prepare_rgb_cloud,
+    render_feature_rays,
+    render_rgbd_rays,
+)
+from .timing import StageTimer, stage
+
+__all__ = ["HNR", "MODEL_NAME", "PanoramaRender", "RGBDRender", "RenderedViews"]
+
+logger = logging.getLogger(__name__)
+
+MODEL_NAME = "hnr"
+
+
+class RenderedViews(NamedTuple):
+    """Output of :meth:`HNR.render`.
+
+    Fields:
+        regions: ``[n_views, H, W, D]`` encoded region features (view-encoder outputs,
+            the ``R_hat`` that L_region supervises).
+        views: ``[n_views, D]`` view features (the view token's output, ``V_hat``).
+        depth: ``[n_views, H, W]`` rendered z-depth of each region ray (0 where empty).
+        rendered: ``[n_views, H, W, D]`` composited region features before the view encoder.
+        opacity: ``[n_views, H, W]`` accumulated opacity of each region ray.
+        n_samples: kept ray samples in total (an int).
+    """
+
+    regions: torch.Tensor
+    views: torch.Tensor
+    depth: torch.Tensor
+    rendered: torch.Tensor
+    opacity: torch.Tensor
+    n_samples: int
+
+
+class PanoramaRender(NamedTuple):
+    """Output of :meth:`HNR.render_panoramas` for ``n_cand`` candidate locations.
+
+    Fields: ``views [n_cand, 12, D]`` (view features), ``encoded [n_cand, 12, D]``
+    (panorama-encoder outputs ``V_tilde``), ``candidate [n_cand, D]`` (their mean: the
+    candidate node embedding), ``regions [n_cand, 12, H, W, D]``, ``depth [n_cand, 12, H, W]``.
+    """
+
+    views: torch.Tensor
+    encoded: torch.Tensor
+    candidate: torch.Tensor
+    regions: torch.Tensor
+    depth: torch.Tensor
+
+
+class RGBDRender(NamedTuple):
+    """Output of :meth:`HNR.render_rgbd`: ``rgb [n_views, r, r, 3]`` in [0, 1],
+    ``depth [n_views, r, r]`` z-depth in metres (0 = no return), ``opacity [n_views, r, r]``."""
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    opacity: torch.Tensor
+
+
+def _as_poses(poses: Any, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    if isinstance(poses, torch.Tensor):
+        m = poses.detach()
+    else:
+        try:
+            m = torch.as_tensor(poses)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise TypeError(
+                f"poses: expected a [n_views, 4, 4] tensor, got {type(poses).__name__}"
+            ) from exc
+    if m.dim() != 3 or m.shape[1:] != (4, 4) or m.shape[0] == 0:
+        raise ValueError(
+            f"poses: expected shape [n_views, 4, 4], n_views >= 1, got {tuple(m.shape)}"
+        )
+    m = m.to(device=device, dtype=dtype)
+    if not bool(torch.isfinite(m).all()):
+        raise ValueError("poses: expected finite matrices, got NaN or inf")
+    return m
+
+
+class HNR(nn.Module):
+    """Hierarchical neural radiance representation (PAPER.md, steps 2-4 and 6).
+
+    Submodules: ``neighbor_encoder`` (q_k), ``feature_mlp`` (MLP_feature), ``view_encoder``,
+    ``panorama_encoder``, and the RGB-D branch ``rgbd_encoder`` + ``rgbd_mlp`` (MLP_rgbd).
+    Floating inputs are cast to the dtype of the parameters (float32 by default; ``.double()``
+    for float64). With ``precision == "bf16"`` the MLPs and transformers run under
+    ``torch.autocast(bfloat16)`` (compositing stays in the parameters' dtype).
+
+    Example:
+        >>> model = HNR(HNRConfig.small())
+        >>> regions, views, depth = model.render_views(cloud, poses)  # poses [n_views, 4, 4]
+    """
+
+    def __init__(self, cfg: HNRConfig | None = None):
+        super().__init__()
+        if cfg is None:
+            cfg = HNRConfig.paper()
+        if not isinstance(cfg, HNRConfig):
+            raise TypeError(f"cfg: expected an HNRConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        d = cfg.feature_dim
+        self.neighbor_encoder = NeighborEncoder(d, cfg.use_pos_embedding)
+        self.feature_mlp = FeatureMLP(d, cfg.k_neighbors, cfg.mlp_width, cfg.mlp_layers)
+        self.view_encoder = ViewEncoder(cfg)
+        self.panorama_encoder = PanoramaEncoder(cfg)
+        self.rgbd_encoder = NeighborEncoder(d, cfg.use_pos_embedding)
+        self.rgbd_mlp = RGBDMLP(
+            d, cfg.k_neighbors, cfg.rgb_neighbors, cfg.rgbd_width, cfg.rgbd_layers
+        )
+        self._precision = "fp32"
+        self.set_precision(cfg.precision)
+
+    # ------------------------------------------------------------------ settings
+    @property
+    def precision(self) -> str:
+        """``"fp32"`` or ``"bf16"`` (autocast for the MLPs and transformers)."""
+        return self._precision
+
+    def set_precision(self, precision: str) -> HNR:
+        """Switch between ``"fp32"`` and ``"bf16"``; returns self."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
+        if precision == "bf16":
+            from ..clip import bf16_supported
+
+            if not bf16_supported(self._device):
+                logger.warning(
+                    "precision 'bf16': %s has no bfloat16 matrix instructions; autocast "
+                    "still works but is likely slower than fp32",
+                    self._device,
+                )
+        self._precision = precision
+        return self
+
+    @property
+    def _device(self) -> torch.device:
+        return self.feature_mlp.output.weight.device
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.feature_mlp.output.weight.dtype
+
+    def _bf16(self) -> bool:
+        return self._precision == "bf16"
+
+    def _autocast(self):
+        if not self._bf16():
+            return contextlib.nullcontext()
+        return torch.autocast(self._device.type, dtype=torch.bfloat16)
+
+    def build_grid(self, cloud: FeatureCloud) -> HashGrid:
+        """The hash grid of ``cloud`` (reuse it across calls while the cloud is unchanged)."""
+        return self.prepare(cloud).grid
+
+    def prepare(self, cloud: FeatureCloud, grid: HashGrid | None = None) -> PreparedCloud:
+        """The cloud cast to the model's dtype / device with its grid (reusable across calls)."""
+        return prepare_cloud(cloud, self.cfg, self._dtype, self._device, grid)
+
+    # ------------------------------------------------------------------ rendering
+    def render(
+        self,
+        cloud: FeatureCloud | PreparedCloud,
+        poses: Any,
+        grid: HashGrid | None = None,
+        *,
+        max_samples_per_ray: int | None = None,
+        fused: bool = True,
+        timer: StageTimer | None = None,
+    ) -> RenderedViews:
+        """Render ``H x W`` region features and the view features of future views.
+
+        All rays of all views go through one call of each op (sampling, neighbours,
+        compositing); the MLP runs over the kept samples in chunks of ``cfg.mlp_chunk``.
+
+        Args:
+            cloud: the feature cloud (``D = cfg.feature_dim``), or :meth:`prepare`'s result.
+            poses: ``[n_views, 4, 4]`` camera-to-world of the future views (OpenCV axes).
+            grid: a prebuilt hash grid of the cloud (else built here).
+            max_samples_per_ray: override of ``cfg.max_samples_per_ray``.
+            fused: the exact fused input layer (default) or the explicit path (reference).
+            timer: optional :class:`StageTimer` for a per-stage breakdown.
+
+        Returns:
+            :class:`RenderedViews`. Differentiable w.r.t. the parameters. An empty cloud or a
+            ray with no feature within ``R_hat`` renders zeros (never NaN).
+        """
+        cfg = self.cfg
+        pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
+        m = _as_poses(poses, self._dtype, self._device)
+        n_views, g = m.shape[0], cfg.grid_size
+        with stage(timer, "rays"):
+            origins, dirs = geometry.camera_rays(m, g, g, cfg.hfov_deg, normalize=True)
+            cos = (dirs * m[:, None, None, :3, 2]).sum(-1)  # distance -> z-depth
+            origins = origins.reshape(-1, 3).contiguous()
+            dirs = dirs.reshape(-1, 3).contiguous()
+        cap = cfg.max_samples_per_ray if max_samples_per_ray is None else max_samples_per_ray
+        rays = render_feature_rays(
+            pc,
+            origins,
+            dirs,
+            self.neighbor_encoder,
+            self.feature_mlp,
+            cfg,
+            bf16=self._bf16(),
+            max_per_ray=cap,
+            fused=fused,
+            timer=timer,
+        )
+        rendered = rays.values.reshape(n_views, cfg.n_regions, cfg.feature_dim)
+        with stage(timer, "view_encoder"), self._autocast():
+            regions, views = self.view_encoder(rendered)
+        regions = regions.to(self._dtype).reshape(n_views, g, g, cfg.feature_dim)
+        return RenderedViews(
+            regions=regions,
+            views=views.to(self._dtype),
+            depth=rays.depth.reshape(n_views, g, g) * cos,
+            rendered=rendered.reshape(n_views, g, g, cfg.feature_dim),
+            opacity=rays.opacity.reshape(n_views, g, g),
+            n_samples=rays.n_samples,
+        )
+
+    def render_views(
+        self, cloud: FeatureCloud | PreparedCloud, poses: Any, grid: HashGrid | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(regions [n_views, H, W, D], views [n_views, D], depth [n_views, H, W])``;
+        see :meth:`render`."""
+        out = self.render(cloud, poses, grid)
+        return out.regions, out.views, out.depth
+
+    forward = render_views
+
+    def encode_panorama(self, views: torch.Tensor) -> torch.Tensor:
+        """Panorama encoder: ``views [batch, 12, D]`` -> ``V_tilde [batch, 12, D]``."""
+        with self._autocast():
+            out = self.panorama_encoder(views.to(self._dtype))
+        return out.to(self._dtype)
+
+    def render_panoramas(
+        self,
+        cloud: FeatureCloud | PreparedCloud,
+        positions: Any,
+        headings: Any,
+        grid: HashGrid | None = None,
+    ) -> PanoramaRender:
+        """Predict the 12-view panoramas at ``n_cand`` candidate locations in one batch.
+
+        Args:
+            positions: ``[n_cand, 3]`` floor points (cameras sit ``CAMERA_HEIGHT`` above).
+            headings: ``[n_cand]`` heading of view 0 of each panorama (radians).
+        """
+        cfg = self.cfg
+        p = torch.as_tensor(positions, dtype=torch.float64)
+        if p.dim() != 2 or p.shape[1] != 3:
+            raise ValueError(f"positions: expected shape [n_cand, 3], got {tuple(p.shape)}")
+        h = torch.as_tensor(headings, dtype=torch.float64).reshape(-1)
+        if h.shape[0] != p.shape[0]:
+            raise ValueError(f"headings: expected shape [{p.shape[0]}], got {tuple(h.shape)}")
+        poses = geometry.panorama_poses(p, h, n_views=cfg.n_pano_views)  # [n_cand, 12, 4, 4]
+        n_cand, n_v = poses.shape[:2]
+        out = self.render(cloud, poses.reshape(-1, 4, 4), grid)
+        views = out.views.reshape(n_cand, n_v, -1)
+        encoded = self.encode_panorama(views)
+        g = cfg.grid_size
+        return PanoramaRender(
+            views=views,
+            encoded=encoded,
+            candidate=encoded.mean(1),
+            regions=out.regions.reshape(n_cand, n_v, g, g, -1),
+            depth=out.depth.reshape(n_cand, n_v, g, g),
+        )
+
+    def render_rgbd(
+        self,
+        cloud: FeatureCloud | PreparedCloud,
+        rgb_cloud: RGBPointCloud | PreparedRGBCloud | None,
+        poses: Any,
+        resolution: int | None = None,
+        grid: HashGrid | None = None,
+        *,
+        fused: bool = True,
+        timer: StageTimer | None = None,
+    ) -> RGBDRender:
+        """Render colour and z-depth images through MLP_rgbd.
+
+        Args:
+            cloud: the feature cloud (its grid decides which samples are kept).
+            rgb_cloud: RGB points lifted from RGB-D (None: features only, e.g. navigation).
+            poses: ``[n_views, 4, 4]`` camera-to-world.
+            resolution: image side (default ``cfg.depth_resolution``, 64 for waypoints).
+
+        Returns:
+            :class:`RGBDRender`. Differentiable w.r.t. the RGB-D branch's parameters.
+        """
+        cfg = self.cfg
+        r = cfg.depth_resolution if resolution is None else resolution
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"resolution: expected a positive int, got {resolution!r}")
+        pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
+        rgb = prepare_rgb_cloud(rgb_cloud, cfg, self._dtype, self._device)
+        m = _as_poses(poses, self._dtype, self._device)
+        n_views = m.shape[0]
+        origins, dirs = geometry.camera_rays(m, r, r, cfg.hfov_deg, normalize=True)
+        cos = (dirs * m[:, None, None, :3, 2]).sum(-1)
+        rays = render_rgbd_rays(
+            pc,
+            rgb,
+            origins.reshape(-1, 3).contiguous(),
+            dirs.reshape(-1, 3).contiguous(),
+            self.rgbd_encoder,
+            self.rgbd_mlp,
+            cfg,
+            bf16=self._bf16(),
+            max_per_ray=cfg.max_samples_per_ray,
+            fused=fused,
+            timer=timer,
+        )
+        return RGBDRender(
+            rgb=rays.values.reshape(n_views, r, r, 3),
+            depth=rays.depth.reshape(n_views, r, r) * cos,
+            opacity=rays.opacity.reshape(n_views, r, r),
+        )
+
+    # ------------------------------------------------------------------ losses
+    def losses(self, **terms: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """:func:`hnr_taichi.model.hnr_losses` with this model's config (weights)."""
+        return hnr_losses(self.cfg, **terms)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path: str | os.PathLike, extra: Any = None, **state: Any) -> Path:
+        """Write an ``"hnr"`` checkpoint (config + ``state_dict`` + any extra ``state``)."""
+        return save_checkpoint(
+            path, MODEL_NAME, self.cfg, {"model": self.state_dict(), **state}, extra=extra
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> HNR:
+        """Rebuild a model from :meth:`save`'s file (refuses another model's checkpoint)."""
+        ckpt = load_checkpoint(path, expected_model=MODEL_NAME, map_location=map_location)
+        try:
+            cfg = HNRConfig.from_dict(dict(ckpt.config))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"checkpoint file {str(path)!r} has an invalid HNRConfig: {exc}"
+            ) from exc
+        model = cls(cfg)
+        model.load_state_dict(ckpt.state["model"])
+        return model

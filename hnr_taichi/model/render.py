@@ -1,0 +1,339 @@
+"""Batched region rendering through the project's ops (PAPER.md, steps 2 and 3).
+
+One call of each op for all rays of all views: ``sample_rays`` (sparse) -> ``radius_knn`` on
+the kept samples -> gather + relative encoding -> MLP (chunked over samples) -> ``composite``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from typing import NamedTuple
+
+import torch
+
+from ..feature_cloud import FeatureCloud, RGBPointCloud
+from ..ops import HashGrid, build_hash_grid, composite, radius_knn, sample_rays
+from .config import HNRConfig
+from .embedding import NeighborEncoder, gather_neighbors, ray_headings, relative_encoding
+from .fused import fused_input_layer, fused_tables
+from .networks import RGBDMLP, FeatureMLP
+from .timing import StageTimer, stage
+
+__all__ = [
+    "PreparedCloud",
+    "PreparedRGBCloud",
+    "RayRender",
+    "prepare_cloud",
+    "prepare_rgb_cloud",
+    "render_feature_rays",
+    "render_rgbd_rays",
+]
+
+logger = logging.getLogger(__name__)
+
+
+class PreparedCloud(NamedTuple):
+    """A feature cloud in the model's dtype and device, with its hash grid.
+
+    Fields: ``features [n_points, D]``, ``positions [n_points, 3]``, ``yaw [n_points]``,
+    ``size [n_points]``, ``grid`` (cell size ``max(R, R_hat)``), ``geometry [n_points, 5]``
+    (positions, yaw and size side by side).
+    """
+
+    features: torch.Tensor
+    positions: torch.Tensor
+    yaw: torch.Tensor
+    size: torch.Tensor
+    grid: HashGrid
+    geometry: torch.Tensor  # [n_points, 5]: x, y, z, yaw, size (one gather per sample)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.positions.shape[0])
+
+
+class PreparedRGBCloud(NamedTuple):
+    """An RGB point cloud in the model's dtype and device: ``positions [n, 3]``,
+    ``colours [n, 3]`` in [0, 1], and its hash grid (cell size = the RGB radius)."""
+
+    positions: torch.Tensor
+    colours: torch.Tensor
+    grid: HashGrid
+
+
+class RayRender(NamedTuple):
+    """Composited result per ray.
+
+    Fields: ``values [n_rays, c]`` (region latents or colours), ``depth [n_rays]`` (expected
+    distance along the unit ray, ``sum_n w_n t_n``; 0 on empty rays), ``opacity [n_rays]``,
+    ``n_samples`` (kept samples, an int).
+    """
+
+    values: torch.Tensor
+    depth: torch.Tensor
+    opacity: torch.Tensor
+    n_samples: int
+
+
+def prepare_cloud(
+    cloud: FeatureCloud,
+    cfg: HNRConfig,
+    dtype: torch.dtype,
+    device: torch.device,
+    grid: HashGrid | None = None,
+) -> PreparedCloud:
+    """Cast ``cloud`` to ``dtype`` / ``device`` and build (or reuse) its hash grid.
+
+    Raises:
+        TypeError: ``cloud`` is not a FeatureCloud; ValueError: its feature size is not D.
+    """
+    if isinstance(cloud, PreparedCloud):
+        return cloud
+    if not isinstance(cloud, FeatureCloud):
+        raise TypeError(f"cloud: expected a FeatureCloud, got {type(cloud).__name__}")
+    if cloud.dim != cfg.feature_dim:
+        raise ValueError(
+            f"cloud: expected features of size feature_dim = {cfg.feature_dim}, got {cloud.dim}"
+        )
+
+    def cast(t: torch.Tensor) -> torch.Tensor:
+        return t.detach().to(device=device, dtype=dtype).contiguous()
+
+    positions = cast(cloud.positions)
+    if positions.numel() and not bool(torch.isfinite(positions).all()):
+        raise ValueError("cloud: expected finite positions, got NaN or inf")
+    if grid is None:
+        grid = build_hash_grid(positions, cfg.cell_size)
+    elif not isinstance(grid, HashGrid) or grid.n_points != positions.shape[0]:
+        raise ValueError(
+            f"grid: expected a HashGrid of the cloud's {positions.shape[0]} points, "
+            f"got {type(grid).__name__}"
+        )
+    features = cloud.features.to(device=device, dtype=dtype)
+    yaw, size = cast(cloud.yaw), cast(cloud.size)
+    geometry = torch.cat([positions, yaw[:, None], size[:, None]], dim=1).contiguous()
+    return PreparedCloud(features, positions, yaw, size, grid, geometry)
+
+
+def prepare_rgb_cloud(
+    rgb_cloud: RGBPointCloud | None,
+    cfg: HNRConfig,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> PreparedRGBCloud:
+    """Cast an RGB cloud (None = no RGB points) and build its grid (cell = RGB radius)."""
+    if rgb_cloud is None:
+        positions = torch.zeros(0, 3, dtype=dtype, device=device)
+        colours = torch.zeros(0, 3, dtype=dtype, device=device)
+    elif isinstance(rgb_cloud, PreparedRGBCloud):
+        return rgb_cloud
+    elif isinstance(rgb_cloud, RGBPointCloud):
+        positions = rgb_cloud.positions.detach().to(device=device, dtype=dtype).contiguous()
+        colours = rgb_cloud.colours.detach().to(device=device, dtype=dtype)
+    else:
+        raise TypeError(
+            f"rgb_cloud: expected an RGBPointCloud or None, got {type(rgb_cloud).__name__}"
+        )
+    return PreparedRGBCloud(positions, colours, build_hash_grid(positions, cfg.rgb_radius))
+
+
+def _autocast(device: torch.device, bf16: bool):
+    if not bf16:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def _chunks(n: int, size: int) -> list[tuple[int, int]]:
+    return [(i, min(n, i + size)) for i in range(0, n, size)] or [(0, 0)]
+
+
+def _encode_neighbors(
+    cloud: PreparedCloud,
+    encoder: NeighborEncoder,
+    positions: torch.Tensor,
+    headings: torch.Tensor,
+    idx: torch.Tensor,
+) -> torch.Tensor:
+    """``g_k (+) q_k`` ``[n, K, D]`` for samples at ``positions [n, 3]`` (headings ``[n]``)."""
+    feats, valid = gather_neighbors(cloud.features, idx)
+    return encoder(feats, _relative(cloud, positions, headings, idx), valid)
+
+
+def _relative(
+    cloud: PreparedCloud, positions: torch.Tensor, headings: torch.Tensor, idx: torch.Tensor
+) -> torch.Tensor:
+    """``[n, K, 6]`` relative geometry of the neighbours ``idx [n, K]``.
+
+    Missing neighbours (-1) get finite placeholder values (those of point 0, or zeros for an
+    empty cloud); the encoders replace them by the missing embedding.
+    """
+    if cloud.n_points == 0:
+        nb = cloud.geometry.new_zeros(*idx.shape, 5)
+    else:
+        nb = cloud.geometry[idx.clamp(min=0)]
+    return relative_encoding(positions, headings, nb[..., :3], nb[..., 3], nb[..., 4])
+
+
+def _sample(
+    cloud: PreparedCloud,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    cfg: HNRConfig,
+    max_per_ray: int | None,
+    timer: StageTimer | None,
+):
+    with stage(timer, "sampling"):
+        samples = sample_rays(
+            cloud.grid,
+            origins,
+            directions,
+            cfg.near,
+            cfg.far,
+            cfg.n_samples,
+            cfg.sample_radius,
+            max_per_ray=max_per_ray,
+        )
+    with stage(timer, "knn"):
+        nb = radius_knn(cloud.grid, samples.positions, cfg.k_neighbors, cfg.knn_radius)
+    headings = ray_headings(directions)[samples.ray_indices]
+    return samples, nb, headings
+
+
+def _composite(sigma, values, samples, timer, dtype) -> tuple:
+    with stage(timer, "composite"):
+        out = composite(
+            sigma.to(dtype),
+            values.to(dtype),
+            samples.delta,
+            samples.ray_indices,
+            samples.n_rays,
+            t=samples.t,
+        )
+    return out
+
+
+def render_feature_rays(
+    cloud: PreparedCloud,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    encoder: NeighborEncoder,
+    mlp: FeatureMLP,
+    cfg: HNRConfig,
+    *,
+    bf16: bool = False,
+    max_per_ray: int | None = None,
+    fused: bool = True,
+    timer: StageTimer | None = None,
+) -> RayRender:
+    """Region features of rays: ``R = sum_n tau_n (1 - exp(-sigma_n Delta_n)) r_n``.
+
+    Args:
+        cloud: from :func:`prepare_cloud`.
+        origins: ``[n_rays, 3]`` in the cloud's dtype.
+        directions: ``[n_rays, 3]`` (normalised inside ``sample_rays``).
+        encoder, mlp: the neighbour encoder and MLP_feature.
+        bf16: run the encoder and MLP under ``torch.autocast(bfloat16)``; compositing stays in
+            the cloud's dtype.
+        max_per_ray: cap on kept samples per ray (None = all; the authors' code uses 8).
+        fused: evaluate the encoder and the MLP's input layer through
+            :mod:`hnr_taichi.model.fused` (exact, much cheaper); False = the explicit path.
+        timer: optional :class:`StageTimer`.
+
+    Returns:
+        :class:`RayRender` with ``values [n_rays, D]``; differentiable w.r.t. the encoder and
+        MLP parameters and the cloud features. Rays with no kept sample give zeros.
+    """
+    dtype = cloud.positions.dtype
+    samples, nb, headings = _sample(cloud, origins, directions, cfg, max_per_ray, timer)
+    n = samples.t.shape[0]
+    device = cloud.positions.device
+    tables = None
+    if fused:
+        with stage(timer, "mlp"), _autocast(device, bf16):
+            tables = fused_tables(encoder, mlp.input, cloud.features, cfg.k_neighbors)
+    latents, sigmas = [], []
+    for lo, hi in _chunks(n, cfg.mlp_chunk):
+        pos, head, idx = samples.positions[lo:hi], headings[lo:hi], nb.idx[lo:hi]
+        if tables is not None:
+            with stage(timer, "gather"):
+                rel = _relative(cloud, pos, head, idx)
+            with stage(timer, "mlp"), _autocast(device, bf16):
+                r, s = mlp.head(fused_input_layer(tables, mlp.input, idx, rel))
+        else:
+            with stage(timer, "gather"), _autocast(device, bf16):
+                x = _encode_neighbors(cloud, encoder, pos, head, idx)
+            with stage(timer, "mlp"), _autocast(device, bf16):
+                r, s = mlp(x)
+        latents.append(r)
+        sigmas.append(s)
+    latent = latents[0] if len(latents) == 1 else torch.cat(latents)
+    sigma = sigmas[0] if len(sigmas) == 1 else torch.cat(sigmas)
+    out = _composite(sigma, latent, samples, timer, dtype)
+    return RayRender(out.values, out.depth, out.opacity, n)
+
+
+def _rgb_inputs(
+    rgb: PreparedRGBCloud,
+    positions: torch.Tensor,
+    headings: torch.Tensor,
+    cfg: HNRConfig,
+) -> torch.Tensor:
+    """``[n, n_rgb, 7]``: colour, rotated relative position / radius, valid flag."""
+    nb = radius_knn(rgb.grid, positions, cfg.rgb_neighbors, cfg.rgb_radius)
+    colours, valid = gather_neighbors(rgb.colours, nb.idx)
+    nb_pos, _ = gather_neighbors(rgb.positions, nb.idx)
+    rel = relative_encoding(positions, headings, nb_pos) / cfg.rgb_radius
+    rel = rel * valid[..., None].to(rel.dtype)
+    return torch.cat([colours, rel, valid[..., None].to(rel.dtype)], dim=-1)
+
+
+def render_rgbd_rays(
+    cloud: PreparedCloud,
+    rgb: PreparedRGBCloud,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    encoder: NeighborEncoder,
+    mlp: RGBDMLP,
+    cfg: HNRConfig,
+    *,
+    bf16: bool = False,
+    max_per_ray: int | None = None,
+    fused: bool = True,
+    timer: StageTimer | None = None,
+) -> RayRender:
+    """Colour and depth of rays through MLP_rgbd: samples where the feature cloud is within
+    R_hat, K nearest features plus ``rgb_neighbors`` nearest RGB points within ``rgb_radius``.
+
+    Returns :class:`RayRender` with ``values [n_rays, 3]`` (colour in [0, 1]) and the expected
+    ray distance as depth (0 on empty rays).
+    """
+    dtype = cloud.positions.dtype
+    device = cloud.positions.device
+    samples, nb, headings = _sample(cloud, origins, directions, cfg, max_per_ray, timer)
+    n = samples.t.shape[0]
+    tables = None
+    if fused:
+        with stage(timer, "mlp"), _autocast(device, bf16):
+            tables = fused_tables(encoder, mlp.feature_input, cloud.features, cfg.k_neighbors)
+    colours, sigmas = [], []
+    for lo, hi in _chunks(n, cfg.mlp_chunk):
+        pos, head, idx = samples.positions[lo:hi], headings[lo:hi], nb.idx[lo:hi]
+        with stage(timer, "gather"):
+            rel = _relative(cloud, pos, head, idx)
+        with stage(timer, "mlp"), _autocast(device, bf16):
+            if tables is not None:
+                pre = fused_input_layer(tables, mlp.feature_input, idx, rel)
+            else:
+                feats, valid = gather_neighbors(cloud.features, idx)
+                pre = mlp.feature_input(encoder(feats, rel, valid).reshape(hi - lo, -1))
+        with stage(timer, "knn"):
+            rgb_in = _rgb_inputs(rgb, pos, head, cfg)
+        with stage(timer, "mlp"), _autocast(device, bf16):
+            c, s = mlp.head(pre, rgb_in)
+        colours.append(c)
+        sigmas.append(s)
+    colour = colours[0] if len(colours) == 1 else torch.cat(colours)
+    sigma = sigmas[0] if len(sigmas) == 1 else torch.cat(sigmas)
+    out = _composite(sigma, colour, samples, timer, dtype)
+    return RayRender(out.values, out.depth, out.opacity, n)

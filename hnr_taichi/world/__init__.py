@@ -1,0 +1,58 @@
+"""The synthetic 3-D world: procedural houses, mesh loading, RGB-D panoramas, navigability.
+
+Quick start::
+
+    from hnr_taichi.world import World
+    world = World.from_seed(0, n_rooms=6)
+    start = world.sample_navigable_point(numpy.random.default_rng(0))[0]
+    pano = world.render_panorama(start, heading=0.0)  # rgb [12, 224, 224, 3], depth [12, 224, 224]
+"""
+
+from hnr_taichi.world.agent import Action, Agent, AgentState, StepResult
+from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, assets_dir, load_catalog
+from hnr_taichi.world.houses import (
+    Door,
+    HouseObject,
+    HouseSpec,
+    Room,
+    build_house_mesh,
+    cached_house,
+    generate_house,
+    load_house_spec,
+    save_house,
+    validate_spec,
+)
+from hnr_taichi.world.mesh import MeshData, load_mesh, mesh_data_from_trimesh
+from hnr_taichi.world.navigation import OccupancyGrid, estimate_floor_height
+from hnr_taichi.world.render import Renderer, RenderResult
+from hnr_taichi.world.world import World
+
+__all__ = [
+    "ROOM_TYPES",
+    "Action",
+    "Agent",
+    "AgentState",
+    "Catalog",
+    "Category",
+    "Door",
+    "HouseObject",
+    "HouseSpec",
+    "MeshData",
+    "OccupancyGrid",
+    "RenderResult",
+    "Renderer",
+    "Room",
+    "StepResult",
+    "World",
+    "assets_dir",
+    "build_house_mesh",
+    "cached_house",
+    "estimate_floor_height",
+    "generate_house",
+    "load_catalog",
+    "load_house_spec",
+    "load_mesh",
+    "mesh_data_from_trimesh",
+    "save_house",
+    "validate_spec",
+]

@@ -1,0 +1,1010 @@
+"""Procedural multi-room houses: spec generation, validation, mesh building, .glb + .json I/O.
+
+A house is a rectangle split into 2-8 axis-aligned rooms (binary space partition), walls
+(0.1 m thick, 2.6 m high) with 0.9 m doorways along a random spanning tree of adjacent rooms
+(plus a few extra doors), per-room floor, wall and ceiling colours, and furniture from the
+catalog placed without overlap, inside its room, clear of every doorway, and such that all
+doorways stay connected for the agent. The same seed gives the same house on any machine:
+all randomness comes from one ``numpy.random.default_rng(seed)`` and every number written to the
+spec is rounded to millimetres.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
+from hnr_taichi.world.mesh import MeshData
+
+__all__ = [
+    "Door",
+    "HouseObject",
+    "HouseSpec",
+    "Room",
+    "build_house_mesh",
+    "cached_house",
+    "face_rooms",
+    "generate_house",
+    "load_house_spec",
+    "point_in_polygon",
+    "save_house",
+    "validate_spec",
+]
+
+logger = logging.getLogger(__name__)
+
+SPEC_VERSION = 1
+WALL_HEIGHT = 2.6
+WALL_THICKNESS = 0.1
+DOOR_WIDTH = 0.9
+DOOR_HEIGHT = 2.1
+DOOR_CLEARANCE = 1.0  # keep-out depth in front of a doorway, metres
+MIN_ROOM_SIDE = 2.4
+EXTERIOR_COLOUR = (150, 150, 150)
+CEILING_COLOUR = (245, 245, 240)
+
+
+@dataclass
+class Room:
+    """A room: ``polygon`` ``[n_corners, 2]`` (CCW, metres) of its floor."""
+
+    id: int
+    type: str
+    polygon: list[list[float]]
+    floor_colour: list[int]
+    wall_colour: list[int]
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """``[2, 2]`` (min xy, max xy)."""
+        p = np.asarray(self.polygon, float)
+        return np.stack([p.min(0), p.max(0)])
+
+    @property
+    def area(self) -> float:
+        p = np.asarray(self.polygon, float)
+        x, y = p[:, 0], p[:, 1]
+        return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+@dataclass
+class Door:
+    """A doorway of ``width`` metres centred at ``centre`` in a wall along ``axis`` ('x'/'y')."""
+
+    id: int
+    rooms: list[int]
+    centre: list[float]
+    width: float
+    axis: str
+
+
+@dataclass
+class HouseObject:
+    """A piece of furniture: footprint centre ``position`` (z = floor), ``yaw`` (radians, the
+    direction it faces), ``size`` ``(depth, width, height)`` metres."""
+
+    id: int
+    category: str
+    colour: str
+    rgb: list[int]
+    room: int
+    position: list[float]
+    yaw: float
+    size: list[float]
+
+    def footprint(self, pad: float = 0.0) -> np.ndarray:
+        """Corners ``[4, 2]`` of the (optionally padded) footprint rectangle."""
+        return _box_corners(
+            self.position[:2], self.size[0] + 2 * pad, self.size[1] + 2 * pad, self.yaw
+        )
+
+
+@dataclass
+class HouseSpec:
+    """Everything needed to rebuild a house mesh; JSON-serialisable."""
+
+    seed: int | None
+    rooms: list[Room]
+    doors: list[Door]
+    objects: list[HouseObject]
+    wall_height: float = WALL_HEIGHT
+    wall_thickness: float = WALL_THICKNESS
+    version: int = SPEC_VERSION
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> HouseSpec:
+        try:
+            return cls(
+                seed=data.get("seed"),
+                rooms=[Room(**r) for r in data["rooms"]],
+                doors=[Door(**d) for d in data["doors"]],
+                objects=[HouseObject(**o) for o in data["objects"]],
+                wall_height=float(data.get("wall_height", WALL_HEIGHT)),
+                wall_thickness=float(data.get("wall_thickness", WALL_THICKNESS)),
+                version=int(data.get("version", SPEC_VERSION)),
+                meta=dict(data.get("meta", {})),
+            )
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"spec: expected a house spec dictionary, got error {exc}") from exc
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1)
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """``[2, 2]`` xy bounds of all rooms."""
+        b = np.stack([r.bounds for r in self.rooms])
+        return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
+
+    def room_at(self, xy: Any) -> np.ndarray:
+        """Room id ``[n]`` containing each point ``[n, 2]`` (-1 = none)."""
+        p = np.atleast_2d(np.asarray(xy, float))[:, :2]
+        out = np.full(len(p), -1, np.int32)
+        for r in self.rooms:
+            out[(out < 0) & point_in_polygon(p, np.asarray(r.polygon, float))] = r.id
+        return out
+
+
+# ----------------------------------------------------------------------------- small geometry
+
+
+def point_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Bool ``[n]``: are points ``[n, 2]`` inside ``polygon`` ``[m, 2]`` (even-odd rule)?"""
+    x, y = points[:, 0:1], points[:, 1:2]
+    x0, y0 = polygon[:, 0], polygon[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    cond = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xi = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return (cond & (x < xi)).sum(1) % 2 == 1
+
+
+def _box_corners(centre: Any, depth: float, width: float, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    fwd, left = np.array([c, s]), np.array([-s, c])
+    ctr = np.asarray(centre, float)
+    hd, hw = depth / 2.0, width / 2.0
+    return np.stack(
+        [
+            ctr + hd * fwd + hw * left,
+            ctr - hd * fwd + hw * left,
+            ctr - hd * fwd - hw * left,
+            ctr + hd * fwd - hw * left,
+        ]
+    )
+
+
+def _rect(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)
+
+
+def _polys_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test for two convex polygons ``[n, 2]``, ``[m, 2]``."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        for e in edges:
+            axis = np.array([-e[1], e[0]])
+            pa, pb = a @ axis, b @ axis
+            if pa.max() <= pb.min() + 1e-9 or pb.max() <= pa.min() + 1e-9:
+                return False
+    return True
+
+
+def _r(x: float) -> float:
+    return round(float(x), 3)
+
+
+# ----------------------------------------------------------------------------- layout
+
+
+def _split_rooms(rng: np.random.Generator, n_rooms: int) -> list[np.ndarray]:
+    """Rectangles ``[x0, y0, x1, y1]`` tiling a house footprint, by binary space partition."""
+    for _attempt in range(100):
+        area = n_rooms * float(rng.uniform(11.0, 17.0))
+        aspect = float(rng.uniform(1.0, 1.7))
+        w = round(math.sqrt(area * aspect), 1)
+        h = round(area / w, 1)
+        rects = [np.array([0.0, 0.0, w, h])]
+        ok = True
+        while len(rects) < n_rooms:
+            order = np.argsort([-(r[2] - r[0]) * (r[3] - r[1]) for r in rects], kind="stable")
+            for idx in order:
+                r = rects[idx]
+                dx, dy = r[2] - r[0], r[3] - r[1]
+                axis = 0 if dx >= dy else 1
+                length = dx if axis == 0 else dy
+                if length >= 2 * MIN_ROOM_SIDE:
+                    lo = max(MIN_ROOM_SIDE, 0.38 * length)
+                    hi = min(length - MIN_ROOM_SIDE, 0.62 * length)
+                    cut = round(float(rng.uniform(lo, hi)), 1)
+                    a, b = r.copy(), r.copy()
+                    a[2 + axis] = r[axis] + cut
+                    b[axis] = r[axis] + cut
+                    rects[idx : idx + 1] = [a, b]
+                    break
+            else:
+                ok = False
+                break
+        if ok:
+            return rects
+    raise RuntimeError("generate_house: could not partition a footprint")  # pragma: no cover
+
+
+def _shared_edges(
+    rects: list[np.ndarray], min_len: float
+) -> list[tuple[int, int, str, float, float, float]]:
+    """Pairs of rooms sharing a wall segment: ``(a, b, axis, line, lo, hi)``; ``axis`` is the
+    wall's direction ('y' = a wall at x = line running along y)."""
+    out = []
+    for i, a in enumerate(rects):
+        for j in range(i + 1, len(rects)):
+            b = rects[j]
+            for k, axis in ((0, "y"), (1, "x")):
+                o = 1 - k
+                if abs(a[2 + k] - b[k]) < 1e-6 or abs(b[2 + k] - a[k]) < 1e-6:
+                    line = a[2 + k] if abs(a[2 + k] - b[k]) < 1e-6 else a[k]
+                    lo, hi = max(a[o], b[o]), min(a[2 + o], b[2 + o])
+                    if hi - lo >= min_len:
+                        out.append((i, j, axis, float(line), float(lo), float(hi)))
+    return out
+
+
+def _place_doors(rng: np.random.Generator, rects: list[np.ndarray]) -> list[Door]:
+    edges = _shared_edges(rects, DOOR_WIDTH + 0.8)
+    order = rng.permutation(len(edges))
+    parent = list(range(len(rects)))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    chosen = []
+    for e in order:
+        a, b = edges[e][0], edges[e][1]
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[ra] = rb
+            chosen.append(e)
+        elif rng.random() < 0.2:
+            chosen.append(e)
+    if len({find(i) for i in range(len(rects))}) != 1:
+        raise RuntimeError("rooms are not connected")  # pragma: no cover (BSP tiles connect)
+    doors = []
+    for e in sorted(chosen):
+        a, b, axis, line, lo, hi = edges[e]
+        m = 0.4 + DOOR_WIDTH / 2
+        t = _r(rng.uniform(lo + m, hi - m))
+        centre = [line, t] if axis == "y" else [t, line]
+        doors.append(
+            Door(
+                id=len(doors),
+                rooms=[a, b],
+                centre=[_r(c) for c in centre],
+                width=DOOR_WIDTH,
+                axis=axis,
+            )
+        )
+    return doors
+
+
+def _door_zone(door: Door, pad: float = 0.15) -> np.ndarray:
+    """Keep-out rectangle ``[4, 2]`` across a doorway, ``DOOR_CLEARANCE`` deep on both sides."""
+    cx, cy = door.centre
+    hw = door.width / 2 + pad
+    if door.axis == "y":
+        return _rect(cx - DOOR_CLEARANCE, cy - hw, cx + DOOR_CLEARANCE, cy + hw)
+    return _rect(cx - hw, cy - DOOR_CLEARANCE, cx + hw, cy + DOOR_CLEARANCE)
+
+
+# ----------------------------------------------------------------------------- walls
+
+
+def _wall_pieces(spec: HouseSpec) -> list[tuple[str, float, float, float]]:
+    """Wall boxes as ``(axis, line, lo, hi)`` with doorways cut out, split at room corners so
+    every piece borders at most one room on each side."""
+    lines: dict[tuple[str, float], list[tuple[float, float]]] = {}
+    for room in spec.rooms:
+        x0, y0 = room.bounds[0]
+        x1, y1 = room.bounds[1]
+        for axis, line, lo, hi in (
+            ("x", y0, x0, x1),
+            ("x", y1, x0, x1),
+            ("y", x0, y0, y1),
+            ("y", x1, y0, y1),
+        ):
+            lines.setdefault((axis, round(float(line), 6)), []).append((float(lo), float(hi)))
+    pieces = []
+    for (axis, line), intervals in sorted(lines.items()):
+        cuts = sorted({v for iv in intervals for v in iv})
+        doors = [
+            (d.centre[1] if axis == "y" else d.centre[0], d.width)
+            for d in spec.doors
+            if d.axis == axis and abs((d.centre[0] if axis == "y" else d.centre[1]) - line) < 1e-6
+        ]
+        for c, w in doors:
+            cuts += [c - w / 2, c + w / 2]
+        cuts = sorted(set(round(v, 6) for v in cuts))
+        for lo, hi in zip(cuts[:-1], cuts[1:], strict=False):
+            mid = 0.5 * (lo + hi)
+            covered = any(a - 1e-6 <= mid <= b + 1e-6 for a, b in intervals)
+            in_door = any(abs(mid - c) < w / 2 for c, w in doors)
+            if covered and not in_door and hi - lo > 1e-6:
+                pieces.append((axis, line, lo, hi))
+    return pieces
+
+
+def _wall_mesh(
+    axis: str,
+    line: float,
+    lo: float,
+    hi: float,
+    t: float,
+    h: float,
+    extend_lo: bool,
+    extend_hi: bool,
+) -> trimesh.Trimesh:
+    a = lo - (t / 2 if extend_lo else 0.0)
+    b = hi + (t / 2 if extend_hi else 0.0)
+    if axis == "x":
+        ext, ctr = (b - a, t, h), ((a + b) / 2, line, h / 2)
+    else:
+        ext, ctr = (t, b - a, h), (line, (a + b) / 2, h / 2)
+    return trimesh.creation.box(
+        extents=ext, transform=trimesh.transformations.translation_matrix(ctr)
+    )
+
+
+# ----------------------------------------------------------------------------- furniture meshes
+
+
+def _box(ext: Any, ctr: Any) -> trimesh.Trimesh:
+    return trimesh.creation.box(
+        extents=ext, transform=trimesh.transformations.translation_matrix(ctr)
+    )
+
+
+def _cyl(radius: float, height: float, ctr: Any, sections: int = 12) -> trimesh.Trimesh:
+    return trimesh.creation.cylinder(
+        radius=radius,
+        height=height,
+        sections=sections,
+        transform=trimesh.transformations.translation_matrix(ctr),
+    )
+
+
+def _shade(rgb: Any, f: float) -> np.ndarray:
+    return np.clip(np.asarray(rgb, float) * f, 0, 255).astype(np.uint8)
+
+
+def _object_parts(
+    shape: str, d: float, w: float, h: float, rgb: Any
+) -> list[tuple[trimesh.Trimesh, np.ndarray]]:
+    """Parts of an object in its local frame (x = facing direction, footprint centred at the
+    origin, z from 0 to h), each with an RGB colour."""
+    c = np.asarray(rgb, np.uint8)
+    dark, light = _shade(c, 0.6), _shade(c, 1.25)
+    if shape == "table":
+        top = 0.04
+        leg = min(0.06, 0.2 * min(d, w))
+        parts = [(_box((d, w, top), (0, 0, h - top / 2)), c)]
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                parts.append(
+                    (
+                        _box(
+                            (leg, leg, h - top),
+                            (sx * (d - leg) / 2, sy * (w - leg) / 2, (h - top) / 2),
+                        ),
+                        dark,
+                    )
+                )
+        return parts
+    if shape == "chair":
+        seat = 0.45
+        leg = 0.04
+        parts = [
+            (_box((d, w, 0.05), (0, 0, seat)), c),
+            (_box((0.05, w, h - seat), (-d / 2 + 0.025, 0, (seat + h) / 2)), c),
+        ]
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                parts.append(
+                    (
+                        _box((leg, leg, seat), (sx * (d - leg) / 2, sy * (w - leg) / 2, seat / 2)),
+                        dark,
+                    )
+                )
+        return parts
+    if shape == "sofa":
+        base = 0.42
+        arm = min(0.15, 0.15 * w)
+        return [
+            (_box((d, w, base), (0, 0, base / 2)), c),
+            (_box((0.2, w, h - base), (-d / 2 + 0.1, 0, (base + h) / 2)), dark),
+            (_box((d, arm, 0.2), (0, w / 2 - arm / 2, base + 0.1)), dark),
+            (_box((d, arm, 0.2), (0, -w / 2 + arm / 2, base + 0.1)), dark),
+        ]
+    if shape == "bed":
+        frame = 0.3
+        return [
+            (_box((d, w, frame), (0, 0, frame / 2)), _shade((120, 75, 40), 1.0)),
+            (_box((d - 0.1, w - 0.06, h - frame), (0.05, 0, (frame + h) / 2)), c),
+            (_box((0.08, w, 1.0), (-d / 2 + 0.04, 0, 0.5)), _shade((120, 75, 40), 0.8)),
+            (_box((0.35, w * 0.7, 0.1), (-d / 2 + 0.3, 0, h + 0.05)), _shade((235, 235, 230), 1.0)),
+        ]
+    if shape == "shelf":
+        parts = [
+            (_box((d, 0.03, h), (0, w / 2 - 0.015, h / 2)), c),
+            (_box((d, 0.03, h), (0, -w / 2 + 0.015, h / 2)), c),
+            (_box((0.02, w, h), (-d / 2 + 0.01, 0, h / 2)), dark),
+        ]
+        n = max(3, int(h / 0.4))
+        for k in range(n + 1):
+            z = min(h - 0.015, 0.015 + k * (h - 0.03) / n)
+            parts.append((_box((d, w, 0.03), (0, 0, z)), c))
+        return parts
+    if shape == "tub":
+        wall = 0.08
+        return [
+            (_box((d, w, 0.1), (0, 0, 0.05)), c),
+            (_box((wall, w, h), (d / 2 - wall / 2, 0, h / 2)), c),
+            (_box((wall, w, h), (-d / 2 + wall / 2, 0, h / 2)), c),
+            (_box((d, wall, h), (0, w / 2 - wall / 2, h / 2)), light),
+            (_box((d, wall, h), (0, -w / 2 + wall / 2, h / 2)), light),
+        ]
+    if shape == "toilet":
+        return [
+            (_box((0.2, w, h), (-d / 2 + 0.1, 0, h / 2)), c),
+            (_cyl(min(w, d - 0.2) / 2, 0.42, (0.1, 0, 0.21)), light),
+        ]
+    if shape == "plant":
+        pot_h = 0.3 * h
+        r = min(d, w) / 2
+        return [
+            (_cyl(r * 0.6, pot_h, (0, 0, pot_h / 2)), _shade((170, 90, 50), 1.0)),
+            (
+                trimesh.creation.icosphere(
+                    subdivisions=1, radius=min(r, 0.35 * h)
+                ).apply_translation((0, 0, pot_h + (h - pot_h) / 2)),
+                c,
+            ),
+        ]
+    if shape == "lamp":
+        r = min(d, w) / 2
+        return [
+            (_cyl(r * 0.6, 0.04, (0, 0, 0.02)), dark),
+            (_cyl(0.02, h - 0.3, (0, 0, (h - 0.3) / 2)), dark),
+            (
+                trimesh.creation.cone(radius=r, height=0.3, sections=12).apply_translation(
+                    (0, 0, h - 0.3)
+                ),
+                c,
+            ),
+        ]
+    if shape == "cylinder":
+        return [(_cyl(min(d, w) / 2, h, (0, 0, h / 2)), c)]
+    if shape == "tv":
+        return [
+            (_box((0.06, w, h * 0.8), (0, 0, h * 0.2 + h * 0.4)), _shade((20, 20, 25), 1.0)),
+            (_box((d, 0.3, h * 0.2), (0, 0, h * 0.1)), c),
+        ]
+    # box
+    return [
+        (_box((d, w, h), (0, 0, h / 2)), c),
+        (_box((0.01, w * 0.9, h * 0.8), (d / 2 + 0.005, 0, h * 0.5)), light),
+    ]
+
+
+def _coloured(parts: list[tuple[trimesh.Trimesh, np.ndarray]]) -> trimesh.Trimesh:
+    meshes = []
+    for m, c in parts:
+        m = m.copy()
+        m.unmerge_vertices()
+        m.visual = trimesh.visual.ColorVisuals(
+            m, face_colors=np.append(np.asarray(c, np.uint8)[:3], 255)
+        )
+        meshes.append(m)
+    return trimesh.util.concatenate(meshes)
+
+
+def _slug(name: str) -> str:
+    return name.replace(" ", "-")
+
+
+def build_house_mesh(spec: HouseSpec, catalog: Catalog | None = None) -> trimesh.Scene:
+    """The house as a trimesh scene: one geometry per floor, ceiling, wall piece, doorway sill
+    and lintel, and object.
+
+    Geometries are named ``room_<id>_floor``, ``room_<id>_ceiling``, ``door_<id>_floor``,
+    ``wall_<k>``, ``lintel_<door id>`` and ``obj_<id>_<category>``; all carry per-face
+    colours (vertex colours with unshared vertices in .glb), so a round trip through .glb
+    keeps them.
+    """
+    catalog = catalog or load_catalog()
+    validate_spec(spec, catalog)
+    scene = trimesh.Scene()
+    h, t = spec.wall_height, spec.wall_thickness
+    for room in spec.rooms:
+        poly = np.asarray(room.polygon, float)
+        (x0, y0), (x1, y1) = room.bounds
+        if (
+            len(poly) == 4
+            and np.isin(poly[:, 0], (x0, x1)).all()
+            and np.isin(poly[:, 1], (y0, y1)).all()
+        ):
+            # floors and ceilings stop at the wall faces so no face coincides with a wall's
+            poly = _rect(x0 + t / 2, y0 + t / 2, x1 - t / 2, y1 - t / 2)
+        verts2, faces = _fan(poly)
+        floor = trimesh.Trimesh(np.c_[verts2, np.zeros(len(verts2))], faces, process=False)
+        ceil = trimesh.Trimesh(
+            np.c_[verts2, np.full(len(verts2), h)], faces[:, ::-1], process=False
+        )
+        scene.add_geometry(
+            _coloured([(floor, room.floor_colour)]),
+            node_name=f"room_{room.id}_floor",
+            geom_name=f"room_{room.id}_floor",
+        )
+        scene.add_geometry(
+            _coloured([(ceil, CEILING_COLOUR)]),
+            node_name=f"room_{room.id}_ceiling",
+            geom_name=f"room_{room.id}_ceiling",
+        )
+    floor_of = {r.id: r.floor_colour for r in spec.rooms}
+    for d in spec.doors:
+        cx, cy = d.centre
+        hw = d.width / 2
+        poly = (
+            _rect(cx - t / 2, cy - hw, cx + t / 2, cy + hw)
+            if d.axis == "y"
+            else _rect(cx - hw, cy - t / 2, cx + hw, cy + t / 2)
+        )
+        verts2, faces = _fan(poly)
+        sill = trimesh.Trimesh(np.c_[verts2, np.zeros(len(verts2))], faces, process=False)
+        name = f"door_{d.id}_floor"
+        scene.add_geometry(
+            _coloured([(sill, floor_of[d.rooms[0]])]), node_name=name, geom_name=name
+        )
+    pieces = _wall_pieces(spec)
+    door_edges = set()
+    for d in spec.doors:
+        c = d.centre[1] if d.axis == "y" else d.centre[0]
+        line = d.centre[0] if d.axis == "y" else d.centre[1]
+        door_edges.update(
+            {
+                (d.axis, round(line, 6), round(c - d.width / 2, 6)),
+                (d.axis, round(line, 6), round(c + d.width / 2, 6)),
+            }
+        )
+    colour_of = {r.id: r.wall_colour for r in spec.rooms}
+    for k, (axis, line, lo, hi) in enumerate(pieces):
+        m = _wall_mesh(
+            axis,
+            line,
+            lo,
+            hi,
+            t,
+            h,
+            extend_lo=(axis, round(line, 6), round(lo, 6)) not in door_edges,
+            extend_hi=(axis, round(line, 6), round(hi, 6)) not in door_edges,
+        )
+        m.unmerge_vertices()
+        centroids = m.triangles_center + m.face_normals * (t / 2 + 0.05)
+        rid = spec.room_at(centroids[:, :2])
+        cols = np.array([colour_of.get(int(r), EXTERIOR_COLOUR) for r in rid], np.uint8)
+        cols[np.abs(m.face_normals[:, 2]) > 0.5] = EXTERIOR_COLOUR
+        m.visual = trimesh.visual.ColorVisuals(
+            m, face_colors=np.c_[cols, np.full(len(cols), 255, np.uint8)]
+        )
+        scene.add_geometry(m, node_name=f"wall_{k}", geom_name=f"wall_{k}")
+    for d in spec.doors:  # lintels close the wall above each doorway
+        cx, cy = d.centre
+        ext = (t, d.width, h - DOOR_HEIGHT) if d.axis == "y" else (d.width, t, h - DOOR_HEIGHT)
+        m = _box(ext, (cx, cy, (DOOR_HEIGHT + h) / 2))
+        m.unmerge_vertices()
+        rid = spec.room_at((m.triangles_center + m.face_normals * (t / 2 + 0.05))[:, :2])
+        cols = np.array([colour_of.get(int(r), EXTERIOR_COLOUR) for r in rid], np.uint8)
+        cols[np.abs(m.face_normals[:, 2]) > 0.5] = colour_of[d.rooms[0]]
+        m.visual = trimesh.visual.ColorVisuals(
+            m, face_colors=np.c_[cols, np.full(len(cols), 255, np.uint8)]
+        )
+        scene.add_geometry(m, node_name=f"lintel_{d.id}", geom_name=f"lintel_{d.id}")
+    for obj in spec.objects:
+        cat = catalog.categories[obj.category]
+        d, w, hh = obj.size
+        parts = _object_parts(cat.shape, d, w, hh, obj.rgb)
+        m = _coloured(parts)
+        tf = trimesh.transformations.rotation_matrix(obj.yaw, (0, 0, 1))
+        tf[:3, 3] = [obj.position[0], obj.position[1], obj.position[2]]
+        m.apply_transform(tf)
+        name = f"obj_{obj.id:03d}_{_slug(obj.category)}"
+        scene.add_geometry(m, node_name=name, geom_name=name)
+    return scene
+
+
+def _fan(poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate a convex CCW polygon ``[n, 2]`` as a fan; faces wind CCW seen from +z."""
+    n = len(poly)
+    faces = np.array([[0, i, i + 1] for i in range(1, n - 1)], np.int64)
+    x, y = poly[:, 0], poly[:, 1]
+    signed = 0.5 * (np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    if signed < 0:
+        faces = faces[:, ::-1]
+    return poly, faces
+
+
+def face_rooms(mesh: MeshData, spec: HouseSpec) -> np.ndarray:
+    """Room id ``[n_faces]`` each face looks into (centroid pushed 5 cm along its normal)."""
+    tri = mesh.vertices[mesh.faces].astype(np.float64)
+    centroid = tri.mean(1)
+    n = mesh.face_normals()
+    probe = centroid + n * (spec.wall_thickness / 2 + 0.05)
+    rid = spec.room_at(probe[:, :2])
+    # objects belong to their room
+    by_id = {o.id: o.room for o in spec.objects}
+    obj = mesh.face_object
+    for oid, room in by_id.items():
+        rid[obj == oid] = room
+    return rid.astype(np.int32)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def validate_spec(spec: HouseSpec, catalog: Catalog | None = None) -> None:
+    """Check a spec against the catalog and the house rules.
+
+    Raises ValueError naming the offending room / door / object when: a room type is unknown,
+    a category is not in the catalog, a colour is not one of the category's choices, a size is
+    out of the category's range (1 mm tolerance), a category is placed in a room type it does not
+    belong in, an object's footprint leaves its room, two objects overlap, or an object blocks a
+    doorway.
+    """
+    if not isinstance(spec, HouseSpec):
+        raise TypeError(f"spec: expected a HouseSpec, got {type(spec).__name__}")
+    catalog = catalog or load_catalog()
+    if not (2 <= len(spec.rooms) <= 8):
+        raise ValueError(f"spec.rooms: expected 2 to 8 rooms, got {len(spec.rooms)}")
+    rooms = {}
+    for r in spec.rooms:
+        if r.type not in ROOM_TYPES:
+            raise ValueError(
+                f"spec.rooms[{r.id}].type: expected one of {ROOM_TYPES}, got {r.type!r}"
+            )
+        p = np.asarray(r.polygon, float)
+        if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3 or not np.isfinite(p).all():
+            raise ValueError(
+                f"spec.rooms[{r.id}].polygon: expected [n >= 3, 2] finite, got {p.shape}"
+            )
+        rooms[r.id] = r
+    for d in spec.doors:
+        if len(d.rooms) != 2 or any(x not in rooms for x in d.rooms):
+            raise ValueError(f"spec.doors[{d.id}].rooms: expected two room ids, got {d.rooms}")
+        if d.axis not in ("x", "y"):
+            raise ValueError(f"spec.doors[{d.id}].axis: expected 'x' or 'y', got {d.axis!r}")
+    zones = [_door_zone(d, pad=0.0) for d in spec.doors]
+    prints = []
+    tol = 1e-3
+    for o in spec.objects:
+        where = f"spec.objects[{o.id}] ({o.category})"
+        cat = catalog.categories.get(o.category)
+        if cat is None:
+            raise ValueError(f"{where}.category: expected a catalog category, got {o.category!r}")
+        if o.colour not in cat.colours:
+            raise ValueError(f"{where}.colour: expected one of {cat.colours}, got {o.colour!r}")
+        if o.room not in rooms:
+            raise ValueError(f"{where}.room: expected a room id, got {o.room}")
+        rtype = rooms[o.room].type
+        if rtype not in cat.rooms:
+            raise ValueError(f"{where}: category allowed in {cat.rooms}, placed in a {rtype!r}")
+        size = np.asarray(o.size, float)
+        if (
+            size.shape != (3,)
+            or (size < np.asarray(cat.size_min) - tol).any()
+            or (size > np.asarray(cat.size_max) + tol).any()
+        ):
+            raise ValueError(
+                f"{where}.size: expected between {list(cat.size_min)} and {list(cat.size_max)}, "
+                f"got {o.size}"
+            )
+        if not np.isfinite(np.asarray(o.position, float)).all() or not math.isfinite(o.yaw):
+            raise ValueError(
+                f"{where}.position/yaw: expected finite values, got {o.position}, {o.yaw}"
+            )
+        fp = o.footprint()
+        rb = rooms[o.room].bounds
+        half_t = spec.wall_thickness / 2
+        if (fp < rb[0] + half_t - tol).any() or (fp > rb[1] - half_t + tol).any():
+            raise ValueError(
+                f"{where}.position: footprint leaves room {o.room}: {fp.round(3).tolist()}"
+            )
+        for z, d in zip(zones, spec.doors, strict=True):
+            if _polys_overlap(fp, z):
+                raise ValueError(f"{where}.position: blocks door {d.id} at {d.centre}")
+        for other_id, other in prints:
+            if _polys_overlap(fp, other):
+                raise ValueError(f"{where}.position: overlaps object {other_id}")
+        prints.append((o.id, fp))
+
+
+# ----------------------------------------------------------------------------- generation
+
+
+class _Raster:
+    """Blocked-cell raster of a house plan for the connectivity check during placement."""
+
+    def __init__(self, spec: HouseSpec, cell: float = 0.05, agent_radius: float = 0.1):
+        b = spec.bounds
+        self.origin = b[0] - 0.2
+        self.cell = cell
+        n = np.ceil((b[1] - b[0] + 0.4) / cell).astype(int)
+        xs = self.origin[0] + (np.arange(n[0]) + 0.5) * cell
+        ys = self.origin[1] + (np.arange(n[1]) + 0.5) * cell
+        self.gx, self.gy = np.meshgrid(xs, ys, indexing="ij")
+        self.pts = np.stack([self.gx.ravel(), self.gy.ravel()], 1)
+        inside = (spec.room_at(self.pts) >= 0).reshape(n)
+        self.blocked = ~inside
+        ht = spec.wall_thickness / 2
+        for axis, line, lo, hi in _wall_pieces(spec):
+            if axis == "x":
+                self._fill(_rect(lo - ht, line - ht, hi + ht, line + ht))
+            else:
+                self._fill(_rect(line - ht, lo - ht, line + ht, hi + ht))
+        self.r_cells = (agent_radius + 0.05) / cell
+        self.door_cells = [self._cell(d.centre) for d in spec.doors]
+
+    def _cell(self, xy: Any) -> tuple[int, int]:
+        ij = np.floor((np.asarray(xy, float) - self.origin) / self.cell).astype(int)
+        return int(ij[0]), int(ij[1])
+
+    def _mask(self, poly: np.ndarray) -> np.ndarray:
+        lo, hi = poly.min(0), poly.max(0)
+        sel = (
+            (self.pts[:, 0] >= lo[0])
+            & (self.pts[:, 0] <= hi[0])
+            & (self.pts[:, 1] >= lo[1])
+            & (self.pts[:, 1] <= hi[1])
+        )
+        m = np.zeros(len(self.pts), bool)
+        idx = np.nonzero(sel)[0]
+        if len(idx):
+            m[idx] = point_in_polygon(self.pts[idx], poly)
+        return m.reshape(self.blocked.shape)
+
+    def _fill(self, poly: np.ndarray) -> None:
+        self.blocked |= self._mask(poly)
+
+    def connected_with(self, poly: np.ndarray) -> bool:
+        """Would all doorways stay mutually reachable with ``poly`` blocked too?"""
+        blocked = self.blocked | self._mask(poly)
+        free = ndimage.distance_transform_edt(~blocked) > self.r_cells
+        labels, _ = ndimage.label(free, structure=np.ones((3, 3), bool))
+        ids = {int(labels[c]) for c in self.door_cells}
+        return len(ids) <= 1 and 0 not in ids
+
+
+def _assign_types(rng: np.random.Generator, rects: list[np.ndarray]) -> list[str]:
+    n = len(rects)
+    areas = np.array([(r[2] - r[0]) * (r[3] - r[1]) for r in rects])
+    types = [""] * n
+    order = list(np.argsort(-areas, kind="stable"))
+    types[order[0]] = "living room"
+    rest = ["kitchen", "bedroom", "bathroom", "office", "dining room", "hallway"]
+    rest = [rest[i] for i in rng.permutation(len(rest))]
+    # the smallest room is the bathroom when there is one
+    if "bathroom" in rest[: n - 1] and n > 2:
+        types[order[-1]] = "bathroom"
+        rest.remove("bathroom")
+        order = order[:-1]
+    for k, idx in enumerate(order[1:]):
+        types[idx] = rest[k] if k < len(rest) else "bedroom"
+    return types
+
+
+class _NoRoom(Exception):
+    """The object does not fit in the room along some axis."""
+
+
+def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    # checked before drawing, so every numpy version consumes the same random numbers
+    if hi < lo:
+        raise _NoRoom
+    return float(rng.uniform(lo, hi))
+
+
+def _sample_object(
+    rng: np.random.Generator, cat: Category, room: Room, t: float
+) -> tuple[list[float], float, list[float], str]:
+    """Random size, colour and pose of a ``cat`` object in ``room`` (walls ``t`` thick).
+
+    Raises _NoRoom when the sampled size does not fit the room.
+    """
+    size = [_r(rng.uniform(a, b)) for a, b in zip(cat.size_min, cat.size_max, strict=True)]
+    colour = str(cat.colours[int(rng.integers(len(cat.colours)))])
+    (x0, y0), (x1, y1) = room.bounds
+    m = t / 2 + 0.03
+    d, w, _ = size
+    if cat.placement == "wall":
+        side = int(rng.integers(4))
+        if side == 0:  # wall at x0, facing +x
+            yaw, x, y = 0.0, x0 + m + d / 2, _uniform(rng, y0 + m + w / 2, y1 - m - w / 2)
+        elif side == 1:  # wall at x1, facing -x
+            yaw, x, y = math.pi, x1 - m - d / 2, _uniform(rng, y0 + m + w / 2, y1 - m - w / 2)
+        elif side == 2:  # wall at y0, facing +y
+            yaw, x, y = math.pi / 2, _uniform(rng, x0 + m + w / 2, x1 - m - w / 2), y0 + m + d / 2
+        else:  # wall at y1, facing -y
+            yaw, x, y = -math.pi / 2, _uniform(rng, x0 + m + w / 2, x1 - m - w / 2), y1 - m - d / 2
+    else:
+        yaw = float(rng.integers(4)) * math.pi / 2 + float(rng.uniform(-0.3, 0.3))
+        r = 0.5 * math.hypot(d, w)
+        x = _uniform(rng, x0 + m + r, x1 - m - r)
+        y = _uniform(rng, y0 + m + r, y1 - m - r)
+    return [_r(x), _r(y), 0.0], _r(yaw), size, colour
+
+
+def generate_house(
+    seed: int, n_rooms: int = 4, catalog: Catalog | None = None, max_objects_per_room: int = 6
+) -> HouseSpec:
+    """Generate a house spec from ``seed`` (same seed and arguments, same house).
+
+    Args:
+        seed: any int, fed to ``numpy.random.default_rng``.
+        n_rooms: number of rooms, 2 to 8.
+        catalog: furniture catalog (default ``assets/catalog.json``).
+        max_objects_per_room: upper bound on furniture per room.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed: expected an int, got {seed!r}")
+    if isinstance(n_rooms, bool) or not isinstance(n_rooms, (int, np.integer)):
+        raise TypeError(f"n_rooms: expected an int, got {n_rooms!r}")
+    if not 2 <= n_rooms <= 8:
+        raise ValueError(f"n_rooms: expected 2 to 8 rooms, got {n_rooms}")
+    catalog = catalog or load_catalog()
+    rng = np.random.default_rng(int(seed))
+    rects = _split_rooms(rng, int(n_rooms))
+    types = _assign_types(rng, rects)
+    rooms = []
+    for i, (r, rt) in enumerate(zip(rects, types, strict=True)):
+        choices = catalog.room_types.get(rt, {})
+        floor = choices.get("floor") or [[170, 150, 120]]
+        wall = choices.get("wall") or [[230, 225, 215]]
+        rooms.append(
+            Room(
+                id=i,
+                type=rt,
+                polygon=[[_r(x), _r(y)] for x, y in _rect(*r)],
+                floor_colour=[int(v) for v in floor[int(rng.integers(len(floor)))]],
+                wall_colour=[int(v) for v in wall[int(rng.integers(len(wall)))]],
+            )
+        )
+    doors = _place_doors(rng, rects)
+    spec = HouseSpec(seed=int(seed), rooms=rooms, doors=doors, objects=[])
+    raster = _Raster(spec)
+    zones = [_door_zone(d) for d in doors]
+    prints: list[np.ndarray] = []
+    for room in rooms:
+        allowed = catalog.for_room(room.type)
+        if not allowed:
+            continue
+        target = int(np.clip(round(room.area / 3.5), 2, max_objects_per_room))
+        placed = 0
+        for _attempt in range(12 * target):
+            if placed >= target:
+                break
+            cat = allowed[int(rng.integers(len(allowed)))]
+            try:
+                pos, yaw, size, colour = _sample_object(rng, cat, room, spec.wall_thickness)
+            except _NoRoom:
+                continue
+            probe = HouseObject(
+                id=len(spec.objects),
+                category=cat.name,
+                colour=colour,
+                rgb=list(catalog.colours[colour]),
+                room=room.id,
+                position=pos,
+                yaw=yaw,
+                size=size,
+            )
+            fp = probe.footprint()
+            (x0, y0), (x1, y1) = room.bounds
+            ht = spec.wall_thickness / 2
+            if (fp < (x0 + ht, y0 + ht)).any() or (fp > (x1 - ht, y1 - ht)).any():
+                continue
+            if any(_polys_overlap(fp, z) for z in zones):
+                continue
+            padded = probe.footprint(pad=0.05)
+            if any(_polys_overlap(padded, p) for p in prints):
+                continue
+            if not raster.connected_with(padded):
+                continue
+            spec.objects.append(probe)
+            prints.append(padded)
+            raster._fill(padded)
+            placed += 1
+    validate_spec(spec, catalog)
+    logger.debug(
+        "house seed %d: %d rooms, %d doors, %d objects",
+        seed,
+        len(rooms),
+        len(doors),
+        len(spec.objects),
+    )
+    return spec
+
+
+# ----------------------------------------------------------------------------- I/O
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_house(
+    spec: HouseSpec, path: str | Path, catalog: Catalog | None = None
+) -> tuple[Path, Path]:
+    """Write ``<path>.glb`` and ``<path>.json`` (``path`` without or with either suffix)."""
+    p = Path(path)
+    stem = p.with_suffix("") if p.suffix in (".glb", ".json") else p
+    glb, js = stem.with_suffix(".glb"), stem.with_suffix(".json")
+    scene = build_house_mesh(spec, catalog)
+    _atomic_write(glb, scene.export(file_type="glb"))
+    _atomic_write(js, spec.to_json().encode())
+    return glb, js
+
+
+def load_house_spec(path: str | Path) -> HouseSpec:
+    """Read a house spec JSON file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"path: expected an existing house spec .json, got {str(p)!r}")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"path: expected valid JSON in {str(p)!r}: {exc}") from exc
+    return HouseSpec.from_dict(data)
+
+
+def default_cache_dir() -> Path:
+    """Cache folder for houses: ``$HNR_CACHE/houses`` or ``~/.cache/hnr_taichi/houses``."""
+    base = os.environ.get("HNR_CACHE")
+    return Path(base) / "houses" if base else Path.home() / ".cache" / "hnr_taichi" / "houses"
+
+
+def cached_house(
+    seed: int, n_rooms: int = 4, cache_dir: str | Path | None = None, catalog: Catalog | None = None
+) -> tuple[Path, Path]:
+    """``(glb, json)`` paths of a generated house, generating and caching it on first use."""
+    d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    stem = d / f"house_s{int(seed)}_r{int(n_rooms)}_v{SPEC_VERSION}"
+    glb, js = stem.with_suffix(".glb"), stem.with_suffix(".json")
+    if glb.is_file() and js.is_file():
+        return glb, js
+    spec = generate_house(seed, n_rooms, catalog)
+    return save_house(spec, stem, catalog)

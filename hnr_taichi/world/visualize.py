@@ -1,0 +1,268 @@
+"""Pictures of worlds and clouds: headless open3d renderings and top-down maps (PIL).
+
+- :func:`render_scene_png`: open3d ``OffscreenRenderer`` (headless; EGL / Vulkan software
+  rendering) of point clouds, meshes, a path and candidate points to a PNG, from a given or an
+  automatic viewpoint. :func:`show` opens the interactive open3d window instead.
+- :func:`top_down_map`: rooms, objects with labels, the navigable region and a path, drawn with
+  numpy and PIL (no matplotlib).
+- :func:`panorama_strip`: the 12 views of a panorama side by side.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+from PIL import Image, ImageDraw
+
+from hnr_taichi.world.mesh import MeshData
+
+__all__ = [
+    "OffscreenUnavailableError",
+    "mesh_to_open3d",
+    "panorama_strip",
+    "path_to_open3d",
+    "points_to_spheres",
+    "render_scene_png",
+    "show",
+    "top_down_map",
+]
+
+logger = logging.getLogger(__name__)
+
+_HINTS = (
+    ("vulkan", "libvulkan1 and mesa-vulkan-drivers (Vulkan loader + lavapipe software driver)"),
+    ("egl", "libegl1 (and libgl1-mesa-dri for the software EGL driver)"),
+    ("libgl", "libgl1"),
+    ("libgomp", "libgomp1"),
+    ("libusb", "libusb-1.0-0"),
+)
+
+
+class OffscreenUnavailableError(RuntimeError):
+    """open3d's offscreen renderer could not start; the message names the missing library."""
+
+
+def _explain(exc: BaseException) -> str:
+    text = str(exc)
+    low = text.lower()
+    for key, lib in _HINTS:
+        if key in low:
+            return (
+                f"open3d offscreen rendering is unavailable: {text}. Missing system library: "
+                f"{lib}. On Debian/Ubuntu: apt-get install -y libegl1 libgl1 libgomp1 "
+                "libusb-1.0-0 libvulkan1 mesa-vulkan-drivers"
+            )
+    return (
+        f"open3d offscreen rendering is unavailable: {text}. It needs EGL or Vulkan "
+        "(apt-get install -y libegl1 libgl1 libvulkan1 mesa-vulkan-drivers)"
+    )
+
+
+def mesh_to_open3d(mesh: MeshData, drop_ceilings: bool = True) -> o3d.geometry.TriangleMesh:
+    """An open3d triangle mesh with per-vertex colours from the shaded face colours (unshared
+    vertices). ``drop_ceilings`` removes downward-facing faces high above the floor, so the
+    inside of a house shows from above."""
+    faces = mesh.faces
+    keep = np.ones(len(faces), bool)
+    if drop_ceilings:
+        n = mesh.face_normals()
+        zc = mesh.vertices[faces].mean(1)[:, 2]
+        lo = mesh.bounds[0, 2]
+        keep = ~((n[:, 2] < -0.5) & (zc > lo + 1.8))
+    f = faces[keep]
+    verts = mesh.vertices[f].reshape(-1, 3).astype(np.float64)
+    # baked headlight-free shading (the renderer draws unlit: fast and deterministic)
+    light = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
+    shade = 0.45 + 0.55 * np.abs(mesh.face_normals()[keep] @ light)
+    cols = mesh.face_colors[keep].astype(np.float64) / 255.0 * shade[:, None]
+    cols = np.repeat(cols, 3, axis=0)
+    tm = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(verts),
+        o3d.utility.Vector3iVector(np.arange(len(verts)).reshape(-1, 3).astype(np.int32)),
+    )
+    tm.vertex_colors = o3d.utility.Vector3dVector(cols)
+    tm.compute_vertex_normals()
+    return tm
+
+
+def path_to_open3d(path: Any, colour: Any = (0.9, 0.1, 0.1)) -> o3d.geometry.LineSet:
+    """A polyline ``[n_points, 3]`` as an open3d LineSet."""
+    p = np.asarray(path, np.float64).reshape(-1, 3)
+    ls = o3d.geometry.LineSet(
+        o3d.utility.Vector3dVector(p),
+        o3d.utility.Vector2iVector(np.stack([np.arange(len(p) - 1), np.arange(1, len(p))], 1)),
+    )
+    ls.colors = o3d.utility.Vector3dVector(
+        np.tile(np.asarray(colour, float), (max(len(p) - 1, 0), 1))
+    )
+    return ls
+
+
+def points_to_spheres(
+    points: Any, radius: float = 0.12, colour: Any = (0.1, 0.8, 0.2)
+) -> o3d.geometry.TriangleMesh:
+    """Small spheres at points ``[n, 3]`` (e.g. candidate waypoints), merged into one mesh."""
+    out = o3d.geometry.TriangleMesh()
+    for p in np.asarray(points, np.float64).reshape(-1, 3):
+        s = o3d.geometry.TriangleMesh.create_sphere(radius, resolution=8)
+        s.translate(p)
+        out += s
+    out.paint_uniform_color(np.asarray(colour, float))
+    out.compute_vertex_normals()
+    return out
+
+
+def _auto_camera(geoms: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Eye and centre looking down at the scene from the south, 55 deg elevation."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for g in geoms:
+        b = g.get_axis_aligned_bounding_box()
+        lo = np.minimum(lo, b.get_min_bound())
+        hi = np.maximum(hi, b.get_max_bound())
+    centre = 0.5 * (lo + hi)
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    elev = np.radians(55.0)
+    direction = np.array([0.0, -np.cos(elev), np.sin(elev)])
+    return centre + direction * radius * 2.0, centre
+
+
+def render_scene_png(
+    geometries: list[Any],
+    path: str | Path,
+    width: int = 800,
+    height: int = 600,
+    eye: Any = None,
+    centre: Any = None,
+    up: Any = (0.0, 0.0, 1.0),
+    fov_deg: float = 60.0,
+    point_size: float = 4.0,
+    background: Any = (1.0, 1.0, 1.0),
+) -> Path:
+    """Render open3d geometries headless to a PNG (unlit colours; points as squares).
+
+    Raises:
+        OffscreenUnavailableError: the renderer cannot start (message names the missing library).
+    """
+    if not geometries:
+        raise ValueError("geometries: expected at least one geometry, got none")
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ValueError(f"{name}: expected a positive int of pixels, got {v!r}")
+    rendering = o3d.visualization.rendering
+    try:
+        r = rendering.OffscreenRenderer(width, height)
+    except Exception as exc:  # open3d raises RuntimeError with the loader's message
+        raise OffscreenUnavailableError(_explain(exc)) from exc
+    try:
+        r.scene.set_background(list(background) + [1.0])
+        r.scene.view.set_post_processing(False)
+        for i, g in enumerate(geometries):
+            mat = rendering.MaterialRecord()
+            if isinstance(g, o3d.geometry.LineSet):
+                mat.shader = "unlitLine"
+                mat.line_width = 3.0
+            elif isinstance(g, o3d.geometry.TriangleMesh):
+                mat.shader = "defaultUnlit"  # colours carry baked shading
+            else:
+                mat.shader = "defaultUnlit"
+                mat.point_size = float(point_size)
+            r.scene.add_geometry(f"g{i}", g, mat)
+        if eye is None or centre is None:
+            auto_eye, auto_centre = _auto_camera(geometries)
+            eye = auto_eye if eye is None else eye
+            centre = auto_centre if centre is None else centre
+        r.setup_camera(
+            float(fov_deg),
+            np.asarray(centre, np.float32),
+            np.asarray(eye, np.float32),
+            np.asarray(up, np.float32),
+        )
+        img = np.asarray(r.render_to_image())
+    finally:
+        del r
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(img).save(out)
+    logger.debug("wrote %s (%dx%d)", out, width, height)
+    return out
+
+
+def show(geometries: list[Any], title: str = "hnr-viz") -> None:
+    """Open the interactive open3d window (needs a display)."""
+    o3d.visualization.draw_geometries(geometries, window_name=title)
+
+
+def panorama_strip(rgb: np.ndarray, depth: np.ndarray | None = None) -> Image.Image:
+    """The views ``[n_views, H, W, 3]`` side by side; with ``depth``, a depth row below
+    (near = bright, far = dark grey scaled to the 99th percentile, no return = black)."""
+    rows = [np.concatenate(list(rgb), axis=1)]
+    if depth is not None:
+        d = np.asarray(depth, np.float32)
+        valid = d > 0
+        far = max(1.0, float(np.percentile(d[valid], 99))) if valid.any() else 1.0
+        g = np.where(valid, 215.0 * (1.0 - np.clip(d / far, 0, 1)) + 40, 0).astype(np.uint8)
+        rows.append(np.repeat(np.concatenate(list(g), axis=1)[..., None], 3, axis=2))
+    return Image.fromarray(np.concatenate(rows, axis=0))
+
+
+def top_down_map(
+    world: Any,
+    path: Any = None,
+    candidates: Any = None,
+    pixels_per_metre: float = 40.0,
+    labels: bool = True,
+) -> Image.Image:
+    """A top-down map of a :class:`~hnr_taichi.world.World`: navigable region, room floors,
+    walls (blocked cells), objects with category labels, an optional path ``[n, 2|3]`` (red,
+    start green, end blue) and candidate points ``[m, 2|3]`` (orange)."""
+    grid = world.occupancy
+    nx, ny = grid.shape
+    # grid picture, x to the right, y up
+    base = np.full((ny, nx, 3), 255, np.uint8)
+    blocked = ~grid.free.T[::-1]
+    base[blocked] = (60, 60, 60)
+    free_not_nav = (grid.free & ~grid.navigable).T[::-1]
+    base[free_not_nav] = (200, 200, 200)
+    scale = pixels_per_metre * grid.cell_size
+    img = Image.fromarray(base).resize(
+        (max(1, int(nx * scale)), max(1, int(ny * scale))), Image.NEAREST
+    )
+    draw = ImageDraw.Draw(img, "RGBA")
+    h_px = img.size[1]
+
+    def to_px(xy: np.ndarray) -> list[tuple[float, float]]:
+        q = (np.asarray(xy, float)[..., :2] - grid.origin) * pixels_per_metre
+        return [(float(a), float(h_px - b)) for a, b in np.atleast_2d(q)]
+
+    spec = getattr(world, "spec", None)
+    if spec is not None:
+        for room in spec.rooms:
+            poly = to_px(np.asarray(room.polygon))
+            draw.polygon(poly, fill=tuple(room.floor_colour) + (70,))
+            c = np.asarray(room.polygon, float).mean(0)
+            if labels:
+                draw.text(to_px(c)[0], f"{room.type} {room.id}", fill=(0, 0, 0, 255), anchor="mm")
+        for obj in spec.objects:
+            poly = to_px(obj.footprint())
+            draw.polygon(poly, fill=tuple(obj.rgb) + (230,), outline=(0, 0, 0, 255))
+            if labels:
+                ctr = to_px(np.asarray(obj.position[:2]))[0]
+                draw.text(ctr, obj.category, fill=(0, 0, 0, 255), anchor="mm")
+    if path is not None:
+        pts = to_px(np.asarray(path, float))
+        if len(pts) > 1:
+            draw.line(pts, fill=(220, 30, 30, 255), width=3)
+        r = 5
+        for (x, y), col in ((pts[0], (30, 170, 30, 255)), (pts[-1], (30, 60, 220, 255))):
+            draw.ellipse([x - r, y - r, x + r, y + r], fill=col)
+    if candidates is not None:
+        for x, y in to_px(np.asarray(candidates, float)):
+            draw.ellipse(
+                [x - 4, y - 4, x + 4, y + 4], fill=(250, 140, 0, 255), outline=(0, 0, 0, 255)
+            )
+    return img
