@@ -33,7 +33,6 @@ import pickle
 import platform
 import subprocess
 import sys
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -41,6 +40,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from .files import atomic_write_bytes
 
 __all__ = [
     "Checkpoint",
@@ -57,15 +58,6 @@ _MAGIC = b"HNRCKPT1"
 _DIGEST_SIZE = 32
 _FORMAT_VERSION = 1
 _PACKAGE_DIR = Path(__file__).resolve().parent
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-_DEFAULT_MODE = 0o666 & ~_umask()
 
 
 @dataclass(frozen=True)
@@ -197,7 +189,7 @@ def save_checkpoint(
         }
     )
     digest = hashlib.sha256(payload).digest()
-    _atomic_write(path, (_MAGIC, digest, payload))
+    atomic_write_bytes(path, _MAGIC, digest, payload)
     logger.info("saved %s checkpoint to %s (%d bytes)", model_name, path, len(payload))
     return path
 
@@ -206,43 +198,6 @@ def _pack(obj: dict[str, Any]) -> bytes:
     buffer = io.BytesIO()
     torch.save(obj, buffer)
     return buffer.getvalue()
-
-
-def _atomic_write(path: Path, chunks: tuple[bytes, ...]) -> None:
-    directory = path.parent if str(path.parent) else Path(".")
-    directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        try:  # mkstemp makes the file 0600; give it the mode a plain open() would
-            os.chmod(tmp_name, path.stat().st_mode & 0o777 if path.exists() else _DEFAULT_MODE)
-        except OSError:
-            pass
-        with os.fdopen(fd, "wb") as handle:
-            for chunk in chunks:
-                handle.write(chunk)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_directory(directory)
-
-
-def _fsync_directory(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _last_line(error: BaseException) -> str:

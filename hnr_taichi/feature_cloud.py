@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +22,8 @@ import open3d as o3d
 import torch
 
 from hnr_taichi import geometry
+
+from .files import atomic_open
 
 __all__ = ["FeatureCloud", "RGBPointCloud", "lift_features", "pca_colours"]
 
@@ -34,17 +34,8 @@ def _atomic_savez(path: str | Path, **arrays: np.ndarray) -> Path:
     p = Path(path)
     if p.suffix != ".npz":
         p = p.with_suffix(p.suffix + ".npz") if p.suffix else p.with_suffix(".npz")
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(p, "wb") as f:
+        np.savez(f, **arrays)
     return p
 
 

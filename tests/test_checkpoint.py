@@ -203,4 +203,6 @@ def test_git_revision_parses_and_checks_the_repository(monkeypatch, tmp_path):
 def test_written_file_is_not_private_to_the_temp_file_mode(tmp_path):
     path = tmp_path / "mode.ckpt"
     save_checkpoint(path, "hnr", {}, {})
-    assert path.stat().st_mode & 0o777 == ckpt_mod._DEFAULT_MODE
+    from hnr_taichi import files
+
+    assert path.stat().st_mode & 0o777 == files._DEFAULT_MODE

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hnr_taichi.files import atomic_write_json
+
 
 def _versions() -> dict[str, str]:
     import scipy
@@ -441,13 +443,6 @@ def bench_compile(b: Bench) -> None:
             )
 
 
-def _atomic_json(path: Path, rows: list[dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(rows, indent=1))
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     args_in = list(sys.argv[1:] if argv is None else argv)
     if "--model" in args_in:
@@ -533,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
         bench_sparse(b, workloads.indoor_cloud(10_000 if args.quick else 100_000, seed=0), dtype)
     if "compile" in parts:
         bench_compile(b)
-    _atomic_json(args.out, b.rows)
+    atomic_write_json(args.out, b.rows, indent=1)
     print(f"wrote {len(b.rows)} rows to {args.out}")
     return 0
 

@@ -13,17 +13,17 @@ within one run.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
 import statistics
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from ..files import atomic_write_json
 
 VARIANTS = ("exact", "cap8", "dense")
 
@@ -171,19 +171,6 @@ def bench_one(
     return out, _stats(times), {k: v / repeats for k, v in timer.seconds.items()}
 
 
-def _atomic_json(path: Path, rows: list[dict[str, Any]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(rows, f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _cos(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
     c = torch.nn.functional.cosine_similarity(a.float(), b.float(), dim=-1).reshape(-1)
     return {"min": float(c.min()), "mean": float(c.mean())}
@@ -315,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
                         "rendered": _cos(out.rendered, reference.rendered),
                     }
                 rows.append(row)
-                _atomic_json(args.out, rows)
+                atomic_write_json(args.out, rows, indent=1)
                 parts = " ".join(f"{k} {v:.2f}" for k, v in breakdown.items() if k != "rays")
                 cos = row.get("cos_to_fp32", {}).get("views", {}).get("min")
                 cos_txt = f"  cos(bf16, fp32) views min {cos:.5f}" if cos is not None else ""
@@ -327,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"{100 * non_mlp:>8.1f}  {parts}{cos_txt}",
                     flush=True,
                 )
-    _atomic_json(args.out, rows)
+    atomic_write_json(args.out, rows, indent=1)
     print(f"wrote {len(rows)} rows to {args.out}")
     return 0
 

@@ -15,7 +15,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,8 @@ from scipy import ndimage
 
 from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
 from hnr_taichi.world.mesh import MeshData
+
+from ..files import atomic_write_bytes
 
 __all__ = [
     "Door",
@@ -952,20 +953,6 @@ def generate_house(
 # ----------------------------------------------------------------------------- I/O
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_house(
     spec: HouseSpec, path: str | Path, catalog: Catalog | None = None
 ) -> tuple[Path, Path]:
@@ -974,8 +961,8 @@ def save_house(
     stem = p.with_suffix("") if p.suffix in (".glb", ".json") else p
     glb, js = stem.with_suffix(".glb"), stem.with_suffix(".json")
     scene = build_house_mesh(spec, catalog)
-    _atomic_write(glb, scene.export(file_type="glb"))
-    _atomic_write(js, spec.to_json().encode())
+    atomic_write_bytes(glb, scene.export(file_type="glb"))
+    atomic_write_bytes(js, spec.to_json().encode())
     return glb, js
 
 

@@ -29,7 +29,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +37,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from hnr_taichi.files import atomic_open
 from vln_policy.episodes import habitat_frame as hf
 
 logger = logging.getLogger(__name__)
@@ -349,22 +349,11 @@ def _read_gzip_json(path: str | os.PathLike[str]) -> Any:
 
 
 def _write_gzip_json_atomic(path: str | os.PathLike[str], obj: Any) -> Path:
-    """Write ``obj`` as gzip JSON to a temp file in the target directory, then os.replace."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as raw:
-            with gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as gz:
-                gz.write(json.dumps(obj, separators=(",", ":")).encode("utf-8"))
-            raw.flush()
-            os.fsync(raw.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
+    """Write ``obj`` as gzip JSON atomically (hnr_taichi.files.atomic_open)."""
+    with atomic_open(path, "wb") as raw:
+        with gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as gz:
+            gz.write(json.dumps(obj, separators=(",", ":")).encode("utf-8"))
+    return Path(path)
 
 
 def _require(record: Mapping[str, Any], key: str, where: str) -> Any:
