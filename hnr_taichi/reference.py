@@ -38,9 +38,12 @@ def _sq_dist(queries: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 
 
 def radius_knn(
-    points: torch.Tensor, queries: torch.Tensor, k: int, radius: float, chunk: int = 2048
+    points: torch.Tensor, queries: torch.Tensor, k: int, radius: float, chunk: int | None = None
 ) -> Neighbors:
-    """Brute-force twin of :func:`hnr_taichi.radius_knn` over ``points [n_points, 3]``."""
+    """Brute-force twin of :func:`hnr_taichi.radius_knn` over ``points [n_points, 3]``.
+
+    Queries are processed ``chunk`` at a time (default: about 2**24 pairs per chunk).
+    """
     n_q = queries.shape[0]
     idx = torch.full((n_q, k), -1, dtype=torch.int64)
     dist = torch.full((n_q, k), math.inf, dtype=queries.dtype)
@@ -48,6 +51,7 @@ def radius_knn(
     if points.shape[0] == 0 or n_q == 0:
         return Neighbors(idx, dist, counts)
     r2 = torch.tensor(radius * radius, dtype=queries.dtype)
+    chunk = chunk or max(1, (1 << 24) // points.shape[0])
     for s in range(0, n_q, chunk):
         d2 = _sq_dist(queries[s : s + chunk], points)
         d2 = torch.where(d2 <= r2, d2, torch.full_like(d2, math.inf))
@@ -80,8 +84,9 @@ def sample_rays(
     r2 = torch.tensor(radius * radius, dtype=origins.dtype)
     keep = torch.zeros(flat.shape[0], dtype=torch.bool)
     if points.shape[0] > 0:
-        for s in range(0, flat.shape[0], 2048):
-            keep[s : s + 2048] = (_sq_dist(flat[s : s + 2048], points) <= r2).any(1)
+        step = max(1, (1 << 24) // points.shape[0])
+        for s in range(0, flat.shape[0], step):
+            keep[s : s + step] = (_sq_dist(flat[s : s + step], points) <= r2).any(1)
     keep = keep.reshape(n_rays, n_samples)
     if max_per_ray is not None:
         keep &= torch.cumsum(keep, dim=1) <= max_per_ray

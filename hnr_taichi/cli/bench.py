@@ -502,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
                 cell=1.0,
                 peers=True,
                 sklearn_peer=not args.quick,
-                ref_subset=512 if args.quick else 2048,
+                ref_subset=256 if args.quick else 512,
             )
         n_rgb = 100_000 if args.quick else 1_000_000
         n_rays = 512 if args.quick else 4096
@@ -517,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
             cell=0.2,
             peers=True,
             sklearn_peer=False,
-            ref_subset=256 if args.quick else 1024,
+            ref_subset=64 if args.quick else 128,
         )
     if "composite" in parts:
         bench_composite(b, 512 if args.quick else 4096, 256, 3)
