@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hnr_taichi.files import atomic_write_json
+from hnr_taichi.files import atomic_open, atomic_write_json
 
 
 def _versions() -> dict[str, str]:
@@ -36,7 +36,7 @@ def _versions() -> dict[str, str]:
         "numpy": np.__version__,
         "scipy": scipy.__version__,
         "python": platform.python_version(),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": _cpu_name(),
     }
     try:
         import taichi
@@ -50,6 +50,17 @@ def _versions() -> dict[str, str]:
         except Exception:
             out[mod] = "missing"
     return out
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _time(fn: Callable[[], object], repeats: int) -> dict[str, float]:
@@ -465,6 +476,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for every method")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats per row")
     parser.add_argument(
+        "--markdown",
+        type=Path,
+        default=None,
+        help="also write the results as a markdown report (e.g. BENCHMARKS.md)",
+    )
+    parser.add_argument(
         "--only",
         choices=["knn", "composite", "sparse", "compile"],
         action="append",
@@ -481,6 +498,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ht.init("cpu")
     repeats = args.repeats or (3 if args.quick else 9)
+    load_start = os.getloadavg()[0]
     b = Bench(repeats, args.threads)
     parts = set(args.only or ["knn", "composite", "sparse", "compile"])
     print(
@@ -530,7 +548,64 @@ def main(argv: list[str] | None = None) -> int:
         bench_compile(b)
     atomic_write_json(args.out, b.rows, indent=1)
     print(f"wrote {len(b.rows)} rows to {args.out}")
+    if args.markdown is not None:
+        command = "hnr-bench " + " ".join(args_in)
+        load = f"load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end"
+        atomic_open_text(args.markdown, markdown_report(b.rows, command.strip(), load))
+        print(f"wrote {args.markdown}")
     return 0
+
+
+def atomic_open_text(path: Path, text: str) -> None:
+    with atomic_open(path, "w") as f:
+        f.write(text)
+
+
+def markdown_report(rows: list[dict], command: str, machine_note: str = "") -> str:
+    """The benchmark rows as markdown: timing tables per op, then speed-up ratios."""
+    v = rows[0]["versions"] if rows else {}
+    lines = [
+        "# Kernel benchmark",
+        "",
+        f"Made by `{command}` (CPU backend, {rows[0].get('threads', '?') if rows else '?'} "
+        f"threads; torch {v.get('torch')}, taichi {v.get('taichi')}, scipy {v.get('scipy')}, "
+        f"open3d {v.get('open3d')}; {v.get('cpu')}{'; ' + machine_note if machine_note else ''})."
+        " Medians over repeats; first calls (compilation "
+        "included) apart. Timings on a shared machine vary by tens of percent between runs:",
+        "compare the ratios within one run.",
+        "",
+        "| op | workload | method | median ms | iqr ms | first call ms | agrees | peer / taichi |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        if "median_ms" not in r:
+            continue
+        agree = f"{r['agree']:.4f}" if "agree" in r else ""
+        ratio = f"{r['speedup_taichi']:.2f}x" if "speedup_taichi" in r else ""
+        lines.append(
+            f"| {r['op']} | {r['workload']} | {r['method']} | {r['median_ms']:.2f} | "
+            f"{r['iqr_ms']:.2f} | {r['first_call_ms']:.1f} | {agree} | {ratio} |"
+        )
+    for r in rows:
+        if r.get("method", "").startswith("summary"):
+            lines += [
+                "",
+                f"Sparse sampling, one 7 x 7 view: {100 * r['kept_fraction']:.1f} % of the "
+                f"samples kept; sampling + neighbours + the paper's MLP_feature take "
+                f"{r['sparse_ms']:.1f} ms sparse vs {r['dense_ms']:.1f} ms dense "
+                f"({r['dense_over_sparse']:.2f}x).",
+            ]
+    compile_rows = [r for r in rows if r.get("op") == "compile"]
+    if compile_rows:
+        lines += [
+            "",
+            "| compile | " + " | ".join(k for k in compile_rows[0] if k.endswith("_s")) + " |",
+        ]
+        lines.append("|---|" + "---:|" * sum(1 for k in compile_rows[0] if k.endswith("_s")))
+        for r in compile_rows:
+            vals = " | ".join(f"{r[k]:.2f}" for k in r if k.endswith("_s"))
+            lines.append(f"| {r['method']} | {vals} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
