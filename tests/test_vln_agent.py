@@ -1,0 +1,213 @@
+"""The navigation loop: an episode end to end, the teacher, lookahead variants, determinism.
+
+Tiny settings: a random tiny CLIP (64 px input, 2 x 2 grid, D = 512), the 3-room shipped
+house, 56 px panoramas, occupancy-grid waypoints, 2-3 decisions.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hnr_taichi.clip import ClipEncoder, random_clip, synthetic_clip_config
+from hnr_taichi.world import World, load_house_spec
+from vln_policy import metrics as vm
+from vln_policy.agent import (
+    AgentConfig,
+    LookaheadAgent,
+    NavigationModels,
+    free_distances,
+    teacher_targets,
+)
+from vln_policy.env import EnvConfig, VLNEnv
+from vln_policy.episodes.r2r import Episode, Goal
+from vln_policy.graph import NodeKind
+from vln_policy.model import PolicyConfig, PolicyModel
+
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+HOUSE = "house_s0_r3"
+
+
+def tiny_clip_config() -> dict:
+    cfg = synthetic_clip_config()
+    cfg["vision_cfg"].update(image_size=64, patch_size=32, width=32, layers=1, head_width=16)
+    cfg["text_cfg"].update(width=32, heads=1, layers=1)
+    return cfg
+
+
+def tiny_clip() -> ClipEncoder:
+    return ClipEncoder(random_clip(tiny_clip_config(), seed=0))
+
+
+def tiny_policy(clip: ClipEncoder, seed: int = 0) -> PolicyModel:
+    torch.manual_seed(seed)
+    cfg = PolicyConfig(
+        hidden_size=32,
+        n_layers=1,
+        n_heads=2,
+        ffn_size=32,
+        instruction_layers=1,
+        panorama_layers=1,
+        text_dim=int(clip.text_width),
+        view_dim=int(clip.embed_dim),
+    )
+    return PolicyModel(cfg).eval()
+
+
+def tiny_world() -> World:
+    return World.from_spec(load_house_spec(ASSETS / "houses" / f"{HOUSE}.json"), name=HOUSE)
+
+
+def tiny_episodes(world: World, n: int = 2, seed: int = 0) -> list[Episode]:
+    """Episodes between random navigable points 3-8 m apart (geodesic)."""
+    rng = np.random.default_rng(seed)
+    out: list[Episode] = []
+    while len(out) < n:
+        a, b = world.sample_navigable_point(rng, 2)
+        d = world.geodesic_distance(a, b)
+        if not 3.0 <= d <= 8.0:
+            continue
+        out.append(
+            Episode(
+                episode_id=str(len(out)),
+                trajectory_id=len(out),
+                scene_id=HOUSE,
+                start_position=tuple(a),
+                start_yaw=float(rng.uniform(-math.pi, math.pi)),
+                goals=(Goal(tuple(b), 3.0),),
+                instruction_text="walk past the table and stop next to the red sofa",
+                reference_path=(tuple(a), tuple(b)),
+            )
+        )
+    return out
+
+
+def copy_house(dst: Path) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copy(ASSETS / "houses" / f"{HOUSE}.json", dst / f"{HOUSE}.json")
+    return dst
+
+
+ENV = EnvConfig(resolution=56, max_steps=200)
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return tiny_world()
+
+
+@pytest.fixture(scope="module")
+def clip() -> ClipEncoder:
+    return tiny_clip()
+
+
+def _agent(clip, variant="single_view", hnr=None, **kw) -> LookaheadAgent:
+    models = NavigationModels(clip, tiny_policy(clip), None, hnr)
+    cfg = AgentConfig(variant=variant, waypoint_source="occupancy", gt_resolution=56, **kw)
+    return LookaheadAgent(models, cfg)
+
+
+@pytest.fixture(scope="module")
+def episode(world) -> Episode:
+    return tiny_episodes(world, 1)[0]
+
+
+@pytest.fixture(scope="module")
+def single_view_result(world, clip, episode):
+    return _agent(clip, max_decisions=3).run([VLNEnv(world, episode, ENV)])[0]
+
+
+def test_episode_runs_end_to_end(single_view_result):
+    res = single_view_result
+    assert isinstance(res.metrics, vm.EpisodeMetrics)
+    assert 1 <= len(res.steps) <= 3
+    assert res.steps[0].candidates.shape[1] == 3 and len(res.steps[0].candidates) >= 1
+    assert res.trajectory.shape[1] == 3
+    assert res.metrics.tl == pytest.approx(
+        float(np.linalg.norm(np.diff(res.trajectory, axis=0), axis=1).sum()), abs=1e-6
+    )
+    assert res.seconds_per_step > 0
+
+
+def test_rollout_is_deterministic(world, clip, episode, single_view_result):
+    again = _agent(clip, max_decisions=3).run([VLNEnv(world, episode, ENV)])[0]
+    np.testing.assert_allclose(again.trajectory, single_view_result.trajectory)
+    assert again.metrics == single_view_result.metrics
+
+
+def test_teacher_picks_nearest_candidate():
+    kinds = torch.tensor(
+        [
+            [NodeKind.VISITED, NodeKind.CANDIDATE, NodeKind.CANDIDATE, NodeKind.LOOKAHEAD],
+            [NodeKind.VISITED, NodeKind.CANDIDATE, NodeKind.CANDIDATE, NodeKind.CANDIDATE],
+        ]
+    )
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    # the lookahead node (0.5 m) and the visited node (0 m) are closer but not candidates
+    dist = torch.tensor([[0.0, 4.0, 2.5, 0.5], [9.0, 3.0, math.inf, 1.0]])
+    action, stop = teacher_targets(dist, kinds, mask, torch.tensor([5.0, 1.2]), 1.5)
+    assert action.tolist() == [3, 0]  # column 3 = node 2; row 1 stops (within 1.5 m)
+    assert stop.tolist() == [False, True]
+    action, _ = teacher_targets(dist, kinds, mask, torch.tensor([5.0, 5.0]), 1.5)
+    assert action.tolist() == [3, 4]
+
+
+def test_teacher_follows_geodesic_in_the_loop(world, clip):
+    """With teacher_probability 1 the agent moves to the candidate nearest the goal."""
+    ep = tiny_episodes(world, 1, seed=3)[0]
+    agent = _agent(clip, max_decisions=1)
+    env = VLNEnv(world, ep, ENV)
+    results, loss, n = agent.run([env], train=True, teacher_probability=1.0)
+    step = results[0].steps[0]
+    goal_d = [world.geodesic_distance(c, ep.goal_position) for c in step.candidates]
+    assert step.action == "move"
+    assert np.linalg.norm(step.target - step.candidates[int(np.argmin(goal_d))]) < 0.51
+    assert n == 1 and torch.isfinite(loss) and loss.requires_grad
+
+
+def test_gt_lookahead_adds_lookahead_nodes(world, clip, episode):
+    res = _agent(clip, "gt_lookahead", max_decisions=1).run([VLNEnv(world, episode, ENV)])[0]
+    assert isinstance(res.metrics, vm.EpisodeMetrics)
+    assert sum(len(s.lookahead) for s in res.steps) > 0
+
+
+@pytest.mark.slow
+def test_hnr_lookahead_runs(world, clip):
+    from hnr_taichi.model import HNR, HNRConfig
+
+    torch.manual_seed(0)
+    hnr = HNR(HNRConfig.small(n_samples=16, mlp_layers=1, view_layers=1)).eval()
+    ep = tiny_episodes(world, 1)[0]
+    agent = _agent(clip, "hnr_lookahead", hnr=hnr, max_decisions=2)
+    res = agent.run([VLNEnv(world, ep, ENV)])[0]
+    assert isinstance(res.metrics, vm.EpisodeMetrics)
+    assert res.cloud is not None and len(res.cloud) > 0
+
+
+def test_free_distances_open_and_blocked(world):
+    rng = np.random.default_rng(0)
+    p = world.sample_navigable_point(rng, 4)
+    free = free_distances(world, p, np.zeros(4))
+    assert free.shape == (4, 120)
+    assert (free >= 0).all() and (free <= 3.25 + 1e-6).all()
+    # a probe point at the reported free distance is navigable
+    for i in range(4):
+        a = 7 * i
+        r = free[i, a]
+        if r > 0:
+            q = p[i, :2] + (r - 1e-3) * np.array(
+                [np.cos(a * 2 * np.pi / 120), np.sin(a * 2 * np.pi / 120)]
+            )
+            assert world.is_navigable(q[None])[0]
+
+
+def test_agent_config_errors_name_the_argument():
+    with pytest.raises(ValueError, match="variant"):
+        AgentConfig(variant="nerf")
+    with pytest.raises(ValueError, match="max_decisions"):
+        AgentConfig(max_decisions=0)

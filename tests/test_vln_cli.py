@@ -1,0 +1,132 @@
+"""vln-navigate and vln-eval on tiny settings: outputs, failed episodes, wrong checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from test_vln_agent import copy_house, tiny_clip_config, tiny_episodes, tiny_policy, tiny_world
+
+from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
+from vln_policy.agent import AgentConfig
+from vln_policy.cli import evaluate, navigate
+from vln_policy.episodes.r2r import Episode, Goal, write_episodes
+from vln_policy.model import save_policy
+from vln_policy.waypoints import WaypointPredictor, save_waypoint_predictor
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("vln_cli")
+    world = tiny_world()
+    eps = tiny_episodes(world, 2, seed=2)
+    lo, _ = world.mesh.bounds
+    broken = dataclasses.replace(
+        eps[0], episode_id="broken", start_position=(float(lo[0]), float(lo[1]), 0.0)
+    )
+    write_episodes(root / "eps.json.gz", [*eps, broken])
+    houses = copy_house(root / "houses")
+    loaded = random_clip(tiny_clip_config(), seed=0)
+    save_clip(root / "clip.pt", loaded.model, loaded.config)
+    clip = ClipEncoder(loaded)
+    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
+    meta = {"agent": agent, "clip": str(root / "clip.pt"), "iteration": 0}
+    save_policy(root / "policy.pt", tiny_policy(clip), meta)
+    save_waypoint_predictor(root / "waypoints.pt", WaypointPredictor())
+    return {"root": root, "houses": houses, "ids": [e.episode_id for e in eps]}
+
+
+def _common(s: dict) -> list[str]:
+    r = s["root"]
+    return [
+        "--episodes",
+        str(r / "eps.json.gz"),
+        "--houses-dir",
+        str(s["houses"]),
+        "--policy",
+        str(r / "policy.pt"),
+        "--waypoints",
+        str(r / "missing_waypoints.pt"),
+        "--hnr",
+        str(r / "missing_hnr.pt"),
+        "--max-decisions",
+        "2",
+    ]
+
+
+def _not_blank(path: Path) -> bool:
+    a = np.asarray(Image.open(path).convert("RGB")).astype(float)
+    return a.std() > 5.0
+
+
+def test_navigate_writes_map_and_cloud(setup, tmp_path, capsys):
+    out = tmp_path / "nav"
+    argv = [*_common(setup), "--episode-id", setup["ids"][0], "--out", str(out), "--quiet"]
+    assert navigate.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "MISSING" in text and "vln-train waypoints" in text  # the fallback is named
+    assert "SPL" in text and "NDTW" in text
+    eid = setup["ids"][0]
+    assert _not_blank(out / f"map_{eid}.png")
+    assert _not_blank(out / f"cloud_{eid}.png")
+    summary = json.loads((out / f"navigate_{eid}.json").read_text())
+    assert set(summary["metrics"]) == {"tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw"}
+
+
+def test_navigate_missing_episode_id(setup, tmp_path, capsys):
+    argv = [*_common(setup), "--episode-id", "nope", "--out", str(tmp_path), "--quiet"]
+    assert navigate.main(argv) == 2
+    assert "nope" in capsys.readouterr().err
+
+
+def test_checkpoint_of_another_model_is_a_clear_error(setup, tmp_path, capsys):
+    argv = [*_common(setup), "--policy", str(setup["root"] / "waypoints.pt")]
+    argv += ["--out", str(tmp_path), "--quiet", "--no-cloud"]
+    assert navigate.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "waypoint_predictor" in err and "vln_policy" in err
+
+
+def test_evaluate_reports_broken_episode_and_finishes_the_rest(setup, tmp_path, capsys):
+    out = tmp_path / "eval"
+    argv = [*_common(setup), "--variants", "single_view", "--out", str(out), "--quiet"]
+    argv += ["--n-bootstrap", "50", "--episode-ids", *setup["ids"], "broken", "missing-id"]
+    assert evaluate.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "broken" in text and "missing-id" in text
+    report = json.loads((out / "results.json").read_text())
+    row = report["configurations"][0]
+    summary = row["summary"]
+    assert summary["n_valid"] == 2
+    assert {f["episode_id"] for f in summary["excluded"]} == {"broken", "missing-id"}
+    assert set(summary["mean"]) == {"tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw"}
+    for lo, hi in summary["ci"].values():
+        assert lo <= hi and math.isfinite(lo)
+    assert row["seconds_per_step"] > 0
+    md = (out / "results.md").read_text()
+    for col in ("TL", "NE", "OSR", "SR", "SPL", "nDTW", "SDTW", "s/step"):
+        assert col in md
+
+
+def test_evaluate_rejects_bad_limit(setup, capsys):
+    assert evaluate.main([*_common(setup), "--limit", "0"]) == 2
+    assert "--limit" in capsys.readouterr().err
+
+
+def test_train_cli_help_lists_config_fields(capsys):
+    from vln_policy.cli import train
+
+    with pytest.raises(SystemExit):
+        train.main(["policy", "--help"])
+    text = capsys.readouterr().out
+    assert "--teacher-start" in text and "--variant" in text
+
+
+def test_episode_with_empty_instruction_is_rejected():
+    with pytest.raises(ValueError, match="instruction"):
+        Episode("x", 0, "h", (0.0, 0.0, 0.0), 0.0, (Goal((1.0, 0.0, 0.0)),), "")

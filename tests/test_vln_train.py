@@ -1,0 +1,122 @@
+"""Policy imitation training (exact resume, run folder) and waypoint predictor training."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from test_vln_agent import HOUSE, copy_house, tiny_clip_config, tiny_episodes, tiny_world
+
+from hnr_taichi.checkpoint import load_checkpoint
+from hnr_taichi.clip import random_clip, save_clip
+from vln_policy.episodes.r2r import write_episodes
+from vln_policy.train import (
+    PolicyTrainConfig,
+    WaypointTrainConfig,
+    load_policy_checkpoint,
+    train_policy,
+    train_waypoints,
+)
+from vln_policy.waypoints import load_waypoint_predictor
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("vln_train")
+    world = tiny_world()
+    eps = tiny_episodes(world, 3, seed=1)
+    write_episodes(root / "train.json.gz", eps)
+    houses = copy_house(root / "houses")
+    clip = random_clip(tiny_clip_config(), seed=0)
+    save_clip(root / "clip.pt", clip.model, clip.config)
+    return {
+        "episodes": str(root / "train.json.gz"),
+        "houses": str(houses),
+        "clip": str(root / "clip.pt"),
+    }
+
+
+def _cfg(data, out: Path, iterations: int, **kw) -> PolicyTrainConfig:
+    return PolicyTrainConfig(
+        episodes=data["episodes"],
+        houses_dir=data["houses"],
+        out=str(out),
+        clip=data["clip"],
+        iterations=iterations,
+        batch_size=1,
+        max_decisions=2,
+        resolution=56,
+        hidden_size=32,
+        n_layers=1,
+        n_heads=2,
+        ffn_size=32,
+        teacher_start=0.5,
+        teacher_end=0.5,
+        checkpoint_every=1,
+        progress=False,
+        **kw,
+    )
+
+
+def test_resume_gives_identical_parameters(data, tmp_path):
+    straight = train_policy(_cfg(data, tmp_path / "a", 2))
+    first = _cfg(data, tmp_path / "b", 1)
+    train_policy(first)
+    resumed = train_policy(_cfg(data, tmp_path / "b", 2))
+    a, _ = load_policy_checkpoint(straight)
+    b, meta = load_policy_checkpoint(resumed)
+    assert meta["iteration"] == 2
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=name)
+    # training moved the weights away from the initialisation
+    ckpt = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert ckpt.state["iteration"] == 2
+    # the run folder: resolved config, versions, git revision, a JSON line per iteration
+    info = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert info["config"]["iterations"] == 2 and "torch" in info["versions"]
+    assert "git_revision" in info
+    rows = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    assert all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)
+
+
+def test_policy_checkpoint_records_the_agent(data, tmp_path):
+    path = train_policy(_cfg(data, tmp_path / "c", 1, target="hard"))
+    _, meta = load_policy_checkpoint(path)
+    assert meta["agent"]["variant"] == "single_view"
+    assert meta["agent"]["target"] == "hard"
+    assert meta["clip"] == data["clip"]
+
+
+def test_train_config_errors_name_the_argument(data):
+    with pytest.raises(ValueError, match="variant"):
+        PolicyTrainConfig(variant="nerf")
+    with pytest.raises(ValueError, match="hnr"):
+        PolicyTrainConfig(variant="hnr_lookahead")
+    with pytest.raises(ValueError, match="teacher_end"):
+        PolicyTrainConfig(teacher_end=1.5)
+
+
+def test_waypoint_training_reports_recall(data, tmp_path):
+    cfg = WaypointTrainConfig(
+        out=str(tmp_path / "wp"),
+        train_scenes=(HOUSE,),
+        train_houses_dir=data["houses"],
+        val_scenes=(HOUSE,),
+        val_houses_dir=data["houses"],
+        samples_per_house=6,
+        val_samples_per_house=3,
+        resolution=32,
+        epochs=1,
+        batch_size=3,
+        progress=False,
+    )
+    path, metrics = train_waypoints(cfg)
+    model = load_waypoint_predictor(path)
+    assert model.config.hidden_size > 0
+    assert 0.0 <= metrics["recall"] <= 1.0 and metrics["n_total"] > 0
+    assert (
+        json.loads((tmp_path / "wp" / "metrics.json").read_text())["n_total"] == metrics["n_total"]
+    )

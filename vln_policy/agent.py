@@ -1,0 +1,686 @@
+"""The navigation loop of the lookahead VLN policy (ETPNav-style map + HNR lookahead nodes).
+
+One *decision* (a "navigation step") of `LookaheadAgent`:
+
+1. the 12-view RGB-D panorama at the agent's pose -> CLIP view embeddings ``[12, D]`` and grid
+   features ``[12, 7, 7, D]`` (lifted with depth into the episode's `FeatureCloud` when the
+   HNR variant needs it);
+2. the waypoint predictor on the panorama's depth -> at most ``max_candidates`` candidates
+   (angle, distance); candidates off the navigable floor are dropped (the controller could not
+   reach them);
+3. the chosen `CandidateRepresentation` (single-view, HNR lookahead, ground-truth lookahead)
+   -> candidate nodes (+ lookahead nodes), all encoded by the policy's one panorama encoder;
+4. `TopologicalMap` update: old lookahead nodes cleared, the agent's node becomes visited
+   (feature: its encoded 12 observed views), candidates and lookahead nodes added;
+5. `PolicyModel` scores -> path-branch max (or candidate scores only) -> STOP or move to the
+   best candidate along the map's Dijkstra path with the low-level controller
+   (`VLNEnv.move_to`).
+
+Several episodes run in lock-step: CLIP, the waypoint predictor, the instruction encoder and
+the policy are called once per decision for all active episodes.
+
+The teacher (`teacher_targets`) picks the candidate nearest the goal by geodesic distance and
+stops within ``stop_distance`` (1.5 m) of it; `LookaheadAgent.run` in training mode returns the
+summed imitation loss (soft or hard target) and follows the teacher or samples from the
+policy (DAgger-style, ``teacher_probability``).
+
+Example::
+
+    models = NavigationModels(clip=ClipEncoder(load_clip("random")), policy=PolicyModel(cfg))
+    agent = LookaheadAgent(models, AgentConfig(variant="single_view", waypoint_source="occupancy"))
+    result = agent.run([VLNEnv(world, episode, EnvConfig(resolution=112))])[0]
+    result.metrics.sr
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from hnr_taichi import geometry
+from hnr_taichi.feature_cloud import FeatureCloud
+from hnr_taichi.world import Action, World
+from vln_policy import metrics as vm
+from vln_policy.env import VLNEnv
+from vln_policy.graph import NodeKind, TopologicalMap
+from vln_policy.model import (
+    PolicyModel,
+    collate_graphs,
+    graph_sample_from_map,
+    hard_target_loss,
+    nearest_candidate_target,
+    nearest_unvisited_target,
+    soft_target_loss,
+)
+from vln_policy.representations import (
+    CandidateNodes,
+    CandidateQuery,
+    CandidateRepresentation,
+    GroundTruthLookaheadRepresentation,
+    HNRLookaheadRepresentation,
+    RenderedPanoramas,
+    SingleViewRepresentation,
+)
+from vln_policy.waypoints import (
+    N_ANGLES,
+    WaypointCandidates,
+    WaypointPredictor,
+    nms_waypoints,
+    waypoint_targets,
+)
+
+__all__ = [
+    "VARIANTS",
+    "AgentConfig",
+    "NavigationModels",
+    "StepRecord",
+    "EpisodeResult",
+    "LookaheadAgent",
+    "free_distances",
+    "occupancy_waypoints",
+    "teacher_targets",
+]
+
+logger = logging.getLogger(__name__)
+
+VARIANTS = ("single_view", "hnr_lookahead", "gt_lookahead")
+TARGETS = ("soft", "hard")
+WAYPOINT_SOURCES = ("predictor", "occupancy")
+N_VIEWS = 12
+VIEW_STEP = 2.0 * math.pi / N_VIEWS
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Settings of `LookaheadAgent`."""
+
+    variant: str = "single_view"  # candidate representation: one of VARIANTS
+    max_decisions: int = 15  # step budget: policy decisions per episode (then STOP)
+    max_candidates: int = 5  # waypoint candidates per decision (ETPNav: 5)
+    waypoint_source: str = "predictor"  # "predictor" (depth network) or "occupancy" (grid oracle)
+    waypoint_threshold: float = 0.3  # heatmap threshold of candidates
+    max_lookahead: int = 3  # lookahead nodes per candidate (lookahead variants)
+    lookahead_threshold: float = 0.3  # heatmap threshold of lookahead waypoints
+    branch_max: bool = True  # path-branch max over candidate + lookahead (False: candidates only)
+    target: str = "soft"  # training target: "soft" (path-branch CE) or "hard" (nearest unvisited)
+    stop_distance: float = 1.5  # the teacher stops within this geodesic distance of the goal (m)
+    lookahead_depth_size: int = 16  # HNR's 7 x 7 depth is upsampled to this for waypoints
+    gt_resolution: int = 112  # side of the real views rendered at candidates (gt_lookahead)
+    hnr_samples: int | None = None  # override HNR's samples per ray at inference (None: keep)
+    no_stop_decisions: int = 1  # STOP is masked for this many first decisions (start != goal)
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        if self.target not in TARGETS:
+            raise ValueError(f"target: expected one of {TARGETS}, got {self.target!r}")
+        if self.waypoint_source not in WAYPOINT_SOURCES:
+            raise ValueError(
+                f"waypoint_source: expected one of {WAYPOINT_SOURCES}, got {self.waypoint_source!r}"
+            )
+        if isinstance(self.no_stop_decisions, bool) or not isinstance(self.no_stop_decisions, int):
+            raise ValueError(
+                f"no_stop_decisions: expected an int >= 0, got {self.no_stop_decisions!r}"
+            )
+        if self.no_stop_decisions < 0:
+            raise ValueError(
+                f"no_stop_decisions: expected an int >= 0, got {self.no_stop_decisions!r}"
+            )
+        for name in ("max_decisions", "max_candidates", "max_lookahead", "gt_resolution"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+        if self.lookahead_depth_size < 16:
+            raise ValueError(
+                f"lookahead_depth_size: expected an int >= 16, got {self.lookahead_depth_size!r}"
+            )
+        for name in ("waypoint_threshold", "lookahead_threshold", "stop_distance"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+        if not isinstance(self.branch_max, bool):
+            raise TypeError(f"branch_max: expected a bool, got {self.branch_max!r}")
+        if self.hnr_samples is not None and (
+            isinstance(self.hnr_samples, bool) or not isinstance(self.hnr_samples, int)
+        ):
+            raise ValueError(f"hnr_samples: expected None or an int, got {self.hnr_samples!r}")
+
+
+@dataclass
+class NavigationModels:
+    """The networks an agent uses (the policy is the only one trained by `vln-train`).
+
+    Attributes:
+        clip: a `hnr_taichi.clip.ClipEncoder` (view embeddings, grid features, text tokens).
+        policy: the `PolicyModel`.
+        waypoints: the depth `WaypointPredictor` (None: only ``waypoint_source="occupancy"``).
+        hnr: the `hnr_taichi.model.HNR` model (needed by the ``hnr_lookahead`` variant).
+    """
+
+    clip: Any
+    policy: PolicyModel
+    waypoints: WaypointPredictor | None = None
+    hnr: Any = None
+
+
+@dataclass
+class StepRecord:
+    """What happened at one decision (for maps and timing)."""
+
+    position: np.ndarray  # [3] agent position at the decision
+    candidates: np.ndarray  # [n_candidates, 3] this decision's candidate positions
+    lookahead: np.ndarray  # [n_lookahead, 3] this decision's lookahead positions
+    action: str  # "stop" or "move"
+    target: np.ndarray | None  # [3] where the agent went (None for stop)
+    seconds: float  # wall time of the decision (perception + policy + move), shared in a batch
+
+
+@dataclass
+class EpisodeResult:
+    """The outcome of one episode."""
+
+    episode_id: str
+    metrics: vm.EpisodeMetrics | vm.EpisodeFailure
+    trajectory: np.ndarray  # [n_actions + 1, 3] low-level positions
+    steps: list[StepRecord] = field(default_factory=list)
+    n_actions: int = 0  # low-level actions taken
+    seconds: float = 0.0  # wall time of the episode
+    cloud: FeatureCloud | None = None  # the episode's feature cloud (HNR variant, or keep_cloud)
+
+    @property
+    def seconds_per_step(self) -> float:
+        """Mean wall time per navigation decision."""
+        return self.seconds / max(1, len(self.steps))
+
+
+# ----------------------------------------------------------------------------- waypoints
+
+
+def free_distances(
+    world: World,
+    positions: np.ndarray,
+    headings: np.ndarray,
+    n_angles: int = N_ANGLES,
+    max_range: float = 3.25,
+    step: float = 0.05,
+) -> np.ndarray:
+    """How far the agent can go along each angle bin before leaving the navigable floor.
+
+    Args:
+        world: the world (its occupancy grid decides).
+        positions: ``[n, 3]`` floor points.
+        headings: ``[n]`` radians; bin ``a`` is the direction ``heading + a * 2 pi / n_angles``.
+        max_range: metres probed (3 m plus the targets' clearance).
+        step: probe spacing in metres.
+
+    Returns:
+        ``[n, n_angles]`` float32 metres (``max_range`` where nothing blocks).
+    """
+    p = np.asarray(positions, np.float64).reshape(-1, 3)
+    h = np.asarray(headings, np.float64).reshape(-1)
+    if len(h) != len(p):
+        raise ValueError(f"headings: expected {len(p)} values (one per position), got {len(h)}")
+    radii = np.arange(step, max_range + 1e-9, step)
+    ang = h[:, None] + np.arange(n_angles) * (2.0 * math.pi / n_angles)  # [n, A]
+    xy = (
+        p[:, None, None, :2]
+        + radii[None, None, :, None] * np.stack([np.cos(ang), np.sin(ang)], -1)[:, :, None, :]
+    )  # [n, A, R, 2]
+    ok = world.is_navigable(xy.reshape(-1, 2)).reshape(len(p), n_angles, len(radii))
+    blocked = ~ok
+    first = np.where(blocked.any(-1), blocked.argmax(-1), len(radii))  # index of first blocked
+    free = np.where(first > 0, radii[np.maximum(first - 1, 0)], 0.0)
+    free = np.where(first == len(radii), max_range, free)
+    return free.astype(np.float32)
+
+
+def occupancy_waypoints(
+    world: World,
+    positions: np.ndarray,
+    headings: np.ndarray,
+    max_candidates: int = 5,
+    threshold: float = 0.3,
+) -> WaypointCandidates:
+    """Waypoints from the occupancy grid (the predictor's training targets, then NMS): the
+    oracle used when no trained waypoint predictor is available, and by the tests."""
+    free = torch.from_numpy(free_distances(world, positions, headings))
+    heat = waypoint_targets(free).heatmap
+    return nms_waypoints(heat, max_candidates=max_candidates, threshold=threshold)
+
+
+# ----------------------------------------------------------------------------- teacher
+
+
+def teacher_targets(
+    goal_distances: torch.Tensor,
+    kinds: torch.Tensor,
+    mask: torch.Tensor,
+    agent_goal_distance: torch.Tensor,
+    stop_distance: float = 1.5,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The teacher's action and stop flag for a batch of maps.
+
+    Args:
+        goal_distances: ``[batch, n_nodes]`` geodesic node-to-goal distances (m, inf allowed).
+        kinds: ``[batch, n_nodes]`` `NodeKind` values.
+        mask: ``[batch, n_nodes]`` real nodes.
+        agent_goal_distance: ``[batch]`` the agent's own geodesic distance to the goal.
+        stop_distance: STOP when the agent is within this distance (m).
+
+    Returns:
+        ``(action [batch] int64, stop [batch] bool)``: the score column of the candidate
+        nearest the goal (``node + 1``), 0 = STOP (within ``stop_distance``, or no candidate).
+    """
+    stop = agent_goal_distance <= stop_distance
+    target = nearest_candidate_target(goal_distances, kinds, mask, stop=stop)
+    return target.argmax(dim=1), stop
+
+
+# ----------------------------------------------------------------------------- agent
+
+
+@dataclass
+class _Episode:
+    env: VLNEnv
+    index: int
+    tmap: TopologicalMap
+    goal_field: np.ndarray
+    cloud: FeatureCloud | None
+    start_time: float
+    steps: list[StepRecord] = field(default_factory=list)
+    done: bool = False
+    target_node: int | None = None
+    result: EpisodeResult | None = None
+
+
+class LookaheadAgent:
+    """Runs episodes with a `PolicyModel` and one candidate representation.
+
+    Args:
+        models: the networks (`NavigationModels`).
+        config: agent settings (`AgentConfig`).
+        keep_cloud: build and return the feature cloud also for variants that do not need it
+            (for the navigation command's picture).
+    """
+
+    def __init__(
+        self, models: NavigationModels, config: AgentConfig | None = None, keep_cloud: bool = False
+    ) -> None:
+        if not isinstance(models, NavigationModels):
+            raise TypeError(f"models: expected NavigationModels, got {type(models).__name__}")
+        config = AgentConfig() if config is None else config
+        if not isinstance(config, AgentConfig):
+            raise TypeError(f"config: expected AgentConfig, got {type(config).__name__}")
+        if config.variant == "hnr_lookahead" and models.hnr is None:
+            raise ValueError("models.hnr: the 'hnr_lookahead' variant needs an HNR model, got None")
+        if config.waypoint_source == "predictor" and models.waypoints is None:
+            raise ValueError(
+                "models.waypoints: waypoint_source='predictor' needs a WaypointPredictor, got "
+                "None (use waypoint_source='occupancy' for the occupancy-grid oracle)"
+            )
+        self.models = models
+        self.config = config
+        self.keep_cloud = keep_cloud
+        if models.hnr is not None and config.hnr_samples is not None:
+            import dataclasses
+
+            models.hnr.cfg = dataclasses.replace(models.hnr.cfg, n_samples=config.hnr_samples)
+
+    # ------------------------------------------------------------------ perception helpers
+    def _waypoints(self, world: World, depth: torch.Tensor, positions, headings, k, thr):
+        """Waypoints of panoramas ``depth [n, 12, H, W]`` at ``positions`` / ``headings``."""
+        if self.config.waypoint_source == "occupancy":
+            return occupancy_waypoints(world, positions, headings, k, thr)
+        return self.models.waypoints.predict(depth, max_candidates=k, threshold=thr)
+
+    def _representation(self, ep: _Episode) -> CandidateRepresentation:
+        cfg = self.config
+        if cfg.variant == "single_view":
+            return SingleViewRepresentation()
+        world = ep.env.world
+        last: dict[str, Any] = {}
+
+        def lookahead_waypoints(depth: torch.Tensor) -> WaypointCandidates:
+            return self._waypoints(
+                world,
+                depth,
+                last["positions"],
+                last["headings"],
+                cfg.max_lookahead,
+                cfg.lookahead_threshold,
+            )
+
+        if cfg.variant == "hnr_lookahead":
+            hnr = self.models.hnr
+            prepared = hnr.prepare(ep.cloud)
+
+            def render(positions: torch.Tensor, headings: torch.Tensor) -> RenderedPanoramas:
+                last["positions"] = positions.detach().cpu().numpy()
+                last["headings"] = headings.detach().cpu().numpy()
+                with torch.no_grad():
+                    out = hnr.render_panoramas(prepared, positions, headings)
+                s = cfg.lookahead_depth_size
+                depth = F.interpolate(out.depth.float(), size=(s, s), mode="nearest")
+                return RenderedPanoramas(out.views.float(), depth)
+
+            return HNRLookaheadRepresentation(
+                render,
+                lookahead_waypoints,
+                threshold=cfg.lookahead_threshold,
+                max_lookahead=cfg.max_lookahead,
+            )
+
+        clip = self.models.clip
+
+        def render_gt(positions: torch.Tensor, headings: torch.Tensor) -> RenderedPanoramas:
+            pos = positions.detach().cpu().numpy().astype(np.float64)
+            hd = headings.detach().cpu().numpy().astype(np.float64)
+            last["positions"], last["headings"] = pos, hd
+            rgb, depth = [], []
+            for p, h in zip(pos, hd, strict=True):
+                r = world.render_panorama(p, float(h), resolution=cfg.gt_resolution, ids=False)
+                rgb.append(r.rgb)
+                depth.append(r.depth)
+            emb = clip.image_embeddings(torch.from_numpy(np.concatenate(rgb)))
+            views = emb.reshape(len(pos), N_VIEWS, -1).float()
+            return RenderedPanoramas(views, torch.from_numpy(np.stack(depth)).float())
+
+        return GroundTruthLookaheadRepresentation(
+            render_gt,
+            lookahead_waypoints,
+            threshold=cfg.lookahead_threshold,
+            max_lookahead=cfg.max_lookahead,
+        )
+
+    def _goal_distance(self, ep: _Episode, points: np.ndarray) -> np.ndarray:
+        grid = ep.env.world.occupancy
+        ij = grid.cell_of(np.asarray(points, float).reshape(-1, 3))
+        nx, ny = grid.shape
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < ny)
+        ijc = np.clip(ij, 0, [nx - 1, ny - 1])
+        d = ep.goal_field[ijc[:, 0], ijc[:, 1]].astype(np.float64)
+        return np.where(inside, d, np.inf)
+
+    # ------------------------------------------------------------------ the loop
+    def run(
+        self,
+        envs: Sequence[VLNEnv],
+        *,
+        train: bool = False,
+        teacher_probability: float = 1.0,
+        generator: torch.Generator | None = None,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> list[EpisodeResult] | tuple[list[EpisodeResult], torch.Tensor, int]:
+        """Run one episode per environment, in lock-step.
+
+        Args:
+            envs: fresh or used `VLNEnv`s (each is reset here).
+            train: imitation mode: compute the teacher's targets and the loss (autograd on),
+                follow the teacher with probability ``teacher_probability`` per decision,
+                otherwise sample the policy's action (DAgger-style).
+            teacher_probability: see ``train``.
+            generator: torch generator for the sampling (seeded by the caller).
+            progress: ``progress(decision, n_active)`` called after every decision.
+
+        Returns:
+            Eval: one `EpisodeResult` per env. Train: ``(results, loss_sum, n_terms)`` with
+            the summed loss over all decisions of all episodes (divide by ``n_terms``).
+        """
+        if len(envs) == 0:
+            raise ValueError("envs: expected at least one VLNEnv, got none")
+        for k, env in enumerate(envs):
+            if not isinstance(env, VLNEnv):
+                raise TypeError(f"envs[{k}]: expected a VLNEnv, got {type(env).__name__}")
+        if not 0.0 <= teacher_probability <= 1.0:
+            raise ValueError(
+                f"teacher_probability: expected a value in [0, 1], got {teacher_probability!r}"
+            )
+        cfg = self.config
+        models = self.models
+        policy = models.policy
+        device = next(policy.parameters()).device
+        need_cloud = cfg.variant == "hnr_lookahead" or self.keep_cloud
+        dim = int(models.clip.embed_dim)
+        episodes: list[_Episode] = []
+        for k, env in enumerate(envs):
+            env.reset()
+            field_ = env.world.occupancy.distance_field(env.episode.goal_position)
+            cloud = FeatureCloud.empty(dim) if need_cloud else None
+            episodes.append(_Episode(env, k, TopologicalMap(), field_, cloud, time.perf_counter()))
+
+        grad = torch.enable_grad() if train else torch.no_grad()
+        loss_sum = torch.zeros((), device=device)
+        n_terms = 0
+        with grad:
+            texts = [e.env.episode.instruction_text for e in episodes]
+            tf = models.clip.text_token_features(texts)
+            max_tokens = policy.config.max_instruction_tokens
+            feats, tmask = tf.features.to(device), tf.mask.to(device)
+            if feats.shape[1] > max_tokens:
+                logger.warning("instructions cut to %d tokens", max_tokens)
+                feats, tmask = feats[:, :max_tokens], tmask[:, :max_tokens]
+            words_all = policy.encode_instruction(feats, tmask)
+            for decision in range(cfg.max_decisions):
+                active = [e for e in episodes if not e.done]
+                if not active:
+                    break
+                t0 = time.perf_counter()
+                out = self._decide(active, words_all, tmask, train, decision)
+                if train:
+                    loss_sum = loss_sum + out["loss"]
+                    n_terms += len(active)
+                actions = out["actions"]
+                if train:
+                    use_teacher = torch.rand(len(active), generator=generator) < teacher_probability
+                    probs = torch.softmax(out["scores"].detach().float(), dim=1)
+                    sampled = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+                    actions = torch.where(use_teacher, out["teacher"], sampled.to(actions.device))
+                seconds = (time.perf_counter() - t0) / len(active)
+                for j, ep in enumerate(active):
+                    self._act(ep, int(actions[j]), out["node_ids"][j], out["records"][j], seconds)
+                    if ep.done:
+                        self._finish(ep)
+                if progress is not None:
+                    progress(decision + 1, sum(not e.done for e in episodes))
+            for ep in episodes:
+                if not ep.done:  # step budget spent: stop where the agent is
+                    if not ep.env.done:
+                        ep.env.step(Action.STOP)
+                    ep.done = True
+                    self._finish(ep)
+        results = [e.result for e in episodes]
+        if train:
+            return results, loss_sum, n_terms
+        return results
+
+    def _decide(
+        self,
+        active: list[_Episode],
+        words_all: torch.Tensor,
+        tmask: torch.Tensor,
+        train: bool,
+        decision: int,
+    ) -> dict[str, Any]:
+        cfg = self.config
+        models = self.models
+        policy = models.policy
+        device = next(policy.parameters()).device
+        obs = [e.env.observe() for e in active]
+        rgb = torch.from_numpy(np.concatenate([o.rgb for o in obs]))
+        depth = torch.from_numpy(np.stack([o.depth for o in obs])).float()
+        vf = models.clip.encode_views(rgb)
+        emb = vf.embedding.reshape(len(active), N_VIEWS, -1).to(device)
+        grid = vf.grid.reshape(len(active), N_VIEWS, *vf.grid.shape[1:])
+        positions = np.stack([o.position for o in obs])
+        headings = np.array([o.heading for o in obs])
+        # waypoints, batched over episodes (the occupancy oracle runs per world)
+        if cfg.waypoint_source == "predictor":
+            wp = models.waypoints.predict(
+                depth, max_candidates=cfg.max_candidates, threshold=cfg.waypoint_threshold
+            )
+            wps = [WaypointCandidates(*(t[j : j + 1] for t in wp)) for j in range(len(active))]
+        else:
+            wps = [
+                occupancy_waypoints(
+                    e.env.world,
+                    positions[j : j + 1],
+                    headings[j : j + 1],
+                    cfg.max_candidates,
+                    cfg.waypoint_threshold,
+                )
+                for j, e in enumerate(active)
+            ]
+        # the visited nodes' features: the 12 observed views
+        angles = (torch.arange(N_VIEWS, device=device).float() * VIEW_STEP)[None].expand(
+            len(active), -1
+        )
+        vmask = torch.ones(len(active), N_VIEWS, dtype=torch.bool, device=device)
+        visited_feat = policy.encode_views(emb, vmask, angles)
+        samples, node_ids, records, goal_d, kinds_l, agent_d = [], [], [], [], [], []
+        for j, ep in enumerate(active):
+            if ep.cloud is not None:
+                poses = geometry.panorama_poses(
+                    torch.as_tensor(positions[j])[None], torch.tensor([headings[j]])
+                )[0]
+                ep.cloud.add_views(grid[j], torch.from_numpy(obs[j].depth), poses, step=decision)
+            keep = wps[j].mask[0]
+            a = wps[j].angles[0][keep].float()
+            r = wps[j].distances[0][keep].float()
+            cand_xy = positions[j][None, :2] + r.numpy()[:, None] * np.stack(
+                [np.cos(headings[j] + a.numpy()), np.sin(headings[j] + a.numpy())], -1
+            )
+            ok = torch.from_numpy(ep.env.world.is_navigable(cand_xy.reshape(-1, 2)))
+            if not bool(ok.all()):
+                logger.debug("dropped %d off-floor candidates", int((~ok).sum()))
+            a, r = a[ok], r[ok]
+            query = CandidateQuery(
+                torch.as_tensor(positions[j], dtype=torch.float32),
+                float(headings[j]),
+                emb[j],
+                a,
+                r,
+            )
+            nodes: CandidateNodes = self._representation(ep)(query, policy.encode_views)
+            tmap = ep.tmap
+            tmap.clear_lookahead()
+            tmap.arrive(positions[j], feature=visited_feat[j], target=None)
+            cur = tmap.current
+            cand_ids = tmap.add_candidates(
+                nodes.positions.detach().cpu().numpy().astype(np.float64),
+                list(nodes.features),
+                parent=cur,
+            )
+            look_pos = nodes.lookahead_positions.detach().cpu().numpy().astype(np.float64)
+            for m, cid in enumerate(cand_ids):
+                sel = (nodes.lookahead_parent == m).nonzero().flatten().tolist()
+                if sel and tmap.kind(cid) == NodeKind.CANDIDATE:
+                    tmap.add_lookahead(
+                        cid, look_pos[sel], [nodes.lookahead_features[i] for i in sel]
+                    )
+            records.append(
+                StepRecord(
+                    positions[j].copy(),
+                    nodes.positions.detach().cpu().numpy().astype(np.float64),
+                    look_pos,
+                    "",
+                    None,
+                    0.0,
+                )
+            )
+            samples.append(graph_sample_from_map(tmap, positions[j], float(headings[j])))
+            node_ids.append(tmap)
+            if train:
+                goal_d.append(torch.as_tensor(self._goal_distance(ep, tmap.positions)))
+                agent_d.append(float(self._goal_distance(ep, positions[j][None])[0]))
+            kinds_l.append(tmap.kinds)
+        batch = collate_graphs([s._replace(features=s.features.to(device)) for s in samples])
+        idx = torch.tensor([e.index for e in active], device=device)
+        out = policy(words_all[idx], tmask[idx], batch)
+        if cfg.branch_max:
+            scores = out.branch_logits
+        else:
+            is_cand = (batch.kinds == int(NodeKind.CANDIDATE)) & batch.mask
+            node = out.logits[:, 1:].masked_fill(~is_cand, -math.inf)
+            scores = torch.cat([out.logits[:, :1], node], dim=1)
+        act_scores = scores.detach()
+        if decision < cfg.no_stop_decisions:
+            # no STOP yet, unless there is nowhere to go
+            can_move = torch.isfinite(act_scores[:, 1:]).any(dim=1)
+            act_scores = act_scores.clone()
+            act_scores[can_move, 0] = -math.inf
+        result: dict[str, Any] = {
+            "scores": act_scores,
+            "train_scores": scores,
+            "actions": act_scores.argmax(dim=1),
+            "node_ids": node_ids,
+            "records": records,
+        }
+        if train:
+            n = batch.mask.shape[1]
+            gd = torch.stack(
+                [F.pad(g.float(), (0, n - g.shape[0]), value=math.inf) for g in goal_d]
+            ).to(device)
+            gd = torch.nan_to_num(gd, nan=math.inf)
+            ad = torch.tensor(agent_d, device=device)
+            teacher, stop = teacher_targets(gd, batch.kinds, batch.mask, ad, cfg.stop_distance)
+            if cfg.target == "soft":
+                target = nearest_candidate_target(gd, batch.kinds, batch.mask, stop=stop)
+                loss = soft_target_loss(scores, target) * len(active)
+            else:
+                hard = nearest_unvisited_target(gd, batch.kinds, batch.mask, stop=stop)
+                loss = hard_target_loss(out.logits, hard) * len(active)
+            result["loss"] = loss
+            result["teacher"] = teacher
+        return result
+
+    def _act(
+        self, ep: _Episode, action: int, tmap: TopologicalMap, record: StepRecord, seconds: float
+    ) -> None:
+        env = ep.env
+        record.seconds = seconds
+        ep.steps.append(record)
+        if action == 0 or action - 1 >= tmap.n_nodes:
+            record.action = "stop"
+            if not env.done:
+                env.step(Action.STOP)
+            ep.done = True
+            return
+        node = action - 1
+        record.action = "move"
+        record.target = tmap.position(node)
+        path = tmap.path_from_current(node) or [node]
+        t0 = time.perf_counter()
+        for n in path[1:] if len(path) > 1 else path:
+            try:
+                env.move_to(tmap.position(n))
+            except ValueError as exc:
+                logger.warning(
+                    "episode %s: cannot reach node %d: %s", env.episode.episode_id, n, exc
+                )
+                break
+            if env.done:
+                break
+        record.seconds += time.perf_counter() - t0
+        if env.done:
+            ep.done = True
+
+    def _finish(self, ep: _Episode) -> None:
+        env = ep.env
+        metrics = env.metrics()
+        ep.result = EpisodeResult(
+            env.episode.episode_id,
+            metrics,
+            env.trajectory_array(),
+            ep.steps,
+            len(env.actions),
+            time.perf_counter() - ep.start_time,
+            ep.cloud,
+        )

@@ -1,0 +1,1 @@
+"""Command-line entry points of vln_policy: ``vln-navigate``, ``vln-train``, ``vln-eval``."""

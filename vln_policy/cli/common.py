@@ -1,0 +1,216 @@
+"""Shared loading for the vln command lines: default asset paths, checkpoints with clear
+fallbacks (a missing checkpoint is named together with the command that creates it)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from vln_policy.agent import VARIANTS, AgentConfig, NavigationModels
+
+__all__ = [
+    "ASSETS",
+    "DEFAULT_EPISODES",
+    "DEFAULT_GROUND_TRUTH",
+    "DEFAULT_HOUSES",
+    "DEFAULT_HNR",
+    "DEFAULT_WAYPOINTS",
+    "LoadedSetup",
+    "default_policy_path",
+    "add_model_arguments",
+    "load_setup",
+]
+
+logger = logging.getLogger(__name__)
+
+ASSETS = Path(__file__).resolve().parents[2] / "assets"
+DEFAULT_EPISODES = ASSETS / "episodes" / "val_unseen.json.gz"
+DEFAULT_GROUND_TRUTH = ASSETS / "episodes" / "val_unseen_gt.json.gz"
+DEFAULT_HOUSES = ASSETS / "episodes" / "houses"
+DEFAULT_WAYPOINTS = ASSETS / "policy" / "waypoints.pt"
+DEFAULT_HNR = ASSETS / "hnr" / "hnr_small.pt"
+DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip.pt"
+
+
+def default_policy_path(variant: str) -> Path:
+    """``assets/policy/policy_<variant>.pt``."""
+    return ASSETS / "policy" / f"policy_{variant}.pt"
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by vln-navigate and vln-eval."""
+    p.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        help="policy checkpoint (default: assets/policy/policy_<variant>.pt, "
+        "else assets/policy/policy_single_view.pt)",
+    )
+    p.add_argument(
+        "--waypoints",
+        type=Path,
+        default=DEFAULT_WAYPOINTS,
+        help="waypoint predictor checkpoint (missing: the occupancy-grid oracle is used)",
+    )
+    p.add_argument("--hnr", type=Path, default=DEFAULT_HNR, help="HNR checkpoint")
+    p.add_argument(
+        "--clip",
+        default=None,
+        help="CLIP weights spec (default: the one the policy was trained with)",
+    )
+    p.add_argument(
+        "--waypoint-source",
+        choices=("auto", "predictor", "occupancy"),
+        default="auto",
+        help="candidates from the depth predictor or the occupancy-grid oracle (auto: "
+        "predictor when its checkpoint exists)",
+    )
+    p.add_argument("--max-decisions", type=int, default=15, help="policy decisions per episode")
+    p.add_argument(
+        "--candidate-only",
+        action="store_true",
+        help="score candidates only (no path-branch max over lookahead nodes)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed (random fallback weights)")
+
+
+@dataclass
+class LoadedSetup:
+    """Models + agent config + human-readable notes on what was loaded or substituted."""
+
+    models: NavigationModels
+    config: AgentConfig
+    notes: list[str]
+    policy_path: Path | None
+    clip_spec: str
+
+
+def _pick_policy(variant: str, given: Path | None) -> Path | None:
+    if given is not None:
+        if not given.is_file():
+            raise FileNotFoundError(
+                f"--policy: expected an existing policy checkpoint, got {str(given)!r}"
+            )
+        return given
+    for v in (variant, "single_view"):
+        p = default_policy_path(v)
+        if p.is_file():
+            return p
+    return None
+
+
+def load_setup(
+    variant: str,
+    policy: Path | None,
+    waypoints: Path | None,
+    hnr: Path | None,
+    clip: str | None,
+    waypoint_source: str = "auto",
+    max_decisions: int = 15,
+    candidate_only: bool = False,
+    seed: int = 0,
+    **agent_overrides: Any,
+) -> LoadedSetup:
+    """Load everything a navigation run needs, with fallbacks that are written to ``notes``.
+
+    Raises:
+        ValueError: a checkpoint of another model (the message names the file and the model).
+    """
+    from hnr_taichi.clip import ClipEncoder, load_clip
+    from vln_policy.model import PolicyConfig, PolicyModel
+    from vln_policy.train import load_policy_checkpoint
+    from vln_policy.waypoints import load_waypoint_predictor
+
+    if variant not in VARIANTS:
+        raise ValueError(f"--variant: expected one of {VARIANTS}, got {variant!r}")
+    notes: list[str] = []
+    path = _pick_policy(variant, policy)
+    meta: dict[str, Any] = {}
+    model = None
+    if path is not None:
+        model, meta = load_policy_checkpoint(path)
+        trained_variant = meta.get("agent", {}).get("variant")
+        notes.append(
+            f"policy: {path} (trained as {trained_variant}, {meta.get('iteration')} iterations)"
+        )
+        if trained_variant and trained_variant != variant:
+            notes.append(
+                f"note: the policy was trained for {trained_variant!r}, run here as {variant!r}"
+            )
+    else:
+        notes.append(
+            f"policy: MISSING {default_policy_path(variant)} -> using a RANDOMLY INITIALISED "
+            f"policy (seed {seed}); create it with: vln-train policy --variant {variant} "
+            f"--out runs/policy_{variant} and copy runs/policy_{variant}/policy.pt there"
+        )
+    clip_spec = clip or meta.get("clip")
+    if clip_spec is None:
+        clip_spec = "synthetic" if DEFAULT_CLIP.is_file() else "random"
+        if clip_spec == "random":
+            notes.append(
+                f"clip: MISSING {DEFAULT_CLIP} -> random CLIP weights (train the synthetic "
+                "CLIP with scripts/train_synthetic_clip.py)"
+            )
+    encoder = ClipEncoder(load_clip(clip_spec, seed=0))
+    notes.append(f"clip: {clip_spec} ({encoder.source})")
+    if model is None:
+        torch.manual_seed(seed)
+        model = PolicyModel(
+            PolicyConfig(
+                hidden_size=128,
+                n_heads=4,
+                ffn_size=256,
+                text_dim=int(encoder.text_width),
+                view_dim=int(encoder.embed_dim),
+            )
+        ).eval()
+    wp = None
+    if waypoint_source in ("auto", "predictor"):
+        if waypoints is not None and Path(waypoints).is_file():
+            wp = load_waypoint_predictor(waypoints)
+            notes.append(f"waypoints: {waypoints}")
+            source = "predictor"
+        elif waypoint_source == "predictor":
+            raise FileNotFoundError(
+                f"--waypoints: expected an existing waypoint checkpoint, got {str(waypoints)!r} "
+                "(create it with: vln-train waypoints --out runs/waypoints)"
+            )
+        else:
+            source = "occupancy"
+            notes.append(
+                f"waypoints: MISSING {waypoints} -> occupancy-grid oracle candidates; create it "
+                "with: vln-train waypoints --out runs/waypoints (then copy waypoints.pt)"
+            )
+    else:
+        source = "occupancy"
+        notes.append("waypoints: occupancy-grid oracle (--waypoint-source occupancy)")
+    hnr_model = None
+    if variant == "hnr_lookahead":
+        from hnr_taichi.model import HNR, HNRConfig
+
+        if hnr is not None and Path(hnr).is_file():
+            hnr_model = HNR.load(hnr).eval()
+            notes.append(f"hnr: {hnr}")
+        else:
+            torch.manual_seed(seed)
+            hnr_model = HNR(HNRConfig.small()).eval()
+            notes.append(
+                f"hnr: MISSING {hnr} -> a RANDOMLY INITIALISED HNRConfig.small() model; "
+                "create it with the HNR pre-training command (hnr-pretrain)"
+            )
+    agent_kw = dict(meta.get("agent", {}))
+    agent_kw.update(
+        variant=variant,
+        waypoint_source=source,
+        max_decisions=max_decisions,
+        branch_max=not candidate_only,
+    )
+    agent_kw.update(agent_overrides)
+    config = AgentConfig(**agent_kw)
+    models = NavigationModels(encoder, model, wp, hnr_model)
+    return LoadedSetup(models, config, notes, path, clip_spec)

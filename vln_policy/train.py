@@ -1,0 +1,562 @@
+"""Training of the lookahead policy (imitation with the teacher) and of the waypoint predictor.
+
+Policy (`train_policy`, `PolicyTrainConfig`): each iteration runs ``batch_size`` training
+episodes per process in lock-step with `LookaheadAgent` in training mode: at every decision
+the loss is the soft target (cross-entropy of path-branch scores against the candidate
+nearest the goal) or the hard target (node scores against the nearest unvisited node); the
+executed action is the teacher's with probability ``p`` and a sample from the policy
+otherwise (DAgger-style, as ETPNav), with ``p`` decayed linearly from ``teacher_start`` to
+``teacher_end`` over ``teacher_decay_iterations``. One optimiser step per iteration (AdamW,
+gradient clipping).
+
+Determinism and exact resume: iteration ``i`` of rank ``r`` draws its episodes, its dropout
+and its action samples from seeds derived from ``(seed, i, r)`` only, and the checkpoint
+holds the model, the optimiser and ``i``; so ``N`` iterations in one go and ``k`` + resume +
+``N - k`` give identical parameters. The three variants get the same episodes, seeds and
+iterations when run with the same config (only ``variant`` differs).
+
+Multi-process: under ``torchrun`` (``WORLD_SIZE > 1``) a gloo (CPU) or nccl process group is
+set up; the gradients are averaged over ranks with ``all_reduce`` after every backward pass
+(data parallel, as DistributedDataParallel does), rank 0 writes checkpoints and logs.
+
+Run folder (``out``): ``config.json`` (resolved config, versions, git revision),
+``log.jsonl`` (one JSON object per iteration), ``checkpoint.pt`` (latest; atomic) and
+``policy.pt`` (final model).
+
+Waypoint predictor (`train_waypoints`, `WaypointTrainConfig`): panoramas at random navigable
+points of the train houses, targets from the occupancy grid's free distance
+(`vln_policy.agent.free_distances` -> `waypoint_targets`), BCE loss; reports the recall of
+navigable directions on held-out houses (`waypoint_recall`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions
+from vln_policy.agent import VARIANTS, AgentConfig, LookaheadAgent, NavigationModels
+from vln_policy.env import EnvConfig, VLNEnv
+from vln_policy.episodes import read_episodes
+from vln_policy.episodes.generator import world_for_scene
+from vln_policy.model import POLICY_MODEL_NAME, PolicyConfig, PolicyModel, save_policy
+from vln_policy.waypoints import (
+    WaypointPredictor,
+    WaypointPredictorConfig,
+    load_waypoint_predictor,
+    save_waypoint_predictor,
+    waypoint_loss,
+    waypoint_recall,
+    waypoint_targets,
+)
+
+__all__ = [
+    "PolicyTrainConfig",
+    "WaypointTrainConfig",
+    "train_policy",
+    "train_waypoints",
+    "build_models",
+    "write_run_info",
+    "load_policy_checkpoint",
+]
+
+logger = logging.getLogger(__name__)
+
+
+def _seed(*parts: int) -> int:
+    """A 63-bit seed from integers (stable across runs and processes)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(2, np.uint64)[0]) >> 1
+
+
+@dataclass(frozen=True)
+class PolicyTrainConfig:
+    """Settings of `train_policy`."""
+
+    episodes: str = "runs/vln_data/episodes/train.json.gz"  # train episode file (R2R-CE)
+    houses_dir: str | None = "runs/vln_data/episodes/houses"  # house specs of the episodes
+    out: str = "runs/vln_policy"  # run folder (config, log, checkpoints)
+    variant: str = "single_view"  # single_view | hnr_lookahead | gt_lookahead
+    target: str = "soft"  # soft (path-branch CE) or hard (nearest unvisited node)
+    branch_max: bool = True  # path-branch max over candidate + lookahead scores
+    clip: str = "random"  # CLIP weights spec (hnr_taichi.clip.load_clip)
+    waypoints: str | None = None  # waypoint predictor checkpoint (None: occupancy-grid oracle)
+    hnr: str | None = None  # HNR checkpoint (hnr_lookahead only)
+    iterations: int = 100  # optimiser steps
+    batch_size: int = 2  # episodes per iteration per process
+    lr: float = 1e-4  # AdamW learning rate
+    weight_decay: float = 0.01  # AdamW weight decay
+    grad_clip: float = 5.0  # gradient norm clip
+    teacher_start: float = 1.0  # DAgger: probability of the teacher's action at iteration 0
+    teacher_end: float = 0.5  # ... after teacher_decay_iterations
+    teacher_decay_iterations: int = 100  # length of the linear decay
+    max_decisions: int = 10  # decisions per training episode
+    resolution: int = 112  # panorama side in pixels (a multiple of the CLIP grid, 7)
+    seed: int = 0  # master seed
+    hidden_size: int = 128  # PolicyConfig.hidden_size
+    n_layers: int = 4  # PolicyConfig.n_layers
+    n_heads: int = 4  # PolicyConfig.n_heads
+    ffn_size: int = 256  # PolicyConfig.ffn_size
+    checkpoint_every: int = 10  # iterations between checkpoints
+    max_minutes: float | None = None  # wall-clock budget: checkpoint and stop when spent
+    resume: bool = True  # continue from out/checkpoint.pt when it exists
+    progress: bool = True  # tqdm progress bar (rank 0)
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        if self.target not in ("soft", "hard"):
+            raise ValueError(f"target: expected 'soft' or 'hard', got {self.target!r}")
+        for name in (
+            "iterations",
+            "batch_size",
+            "teacher_decay_iterations",
+            "max_decisions",
+            "resolution",
+            "hidden_size",
+            "n_layers",
+            "n_heads",
+            "ffn_size",
+            "checkpoint_every",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+        for name in ("teacher_start", "teacher_end"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name}: expected a probability in [0, 1], got {v!r}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr: expected a finite number > 0, got {self.lr!r}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"max_minutes: expected None or > 0, got {self.max_minutes!r}")
+        if self.variant == "hnr_lookahead" and not self.hnr:
+            raise ValueError("hnr: the 'hnr_lookahead' variant needs an HNR checkpoint path")
+
+    def agent_config(self) -> AgentConfig:
+        return AgentConfig(
+            variant=self.variant,
+            max_decisions=self.max_decisions,
+            waypoint_source="predictor" if self.waypoints else "occupancy",
+            branch_max=self.branch_max,
+            target=self.target,
+        )
+
+    def policy_config(self, clip: Any) -> PolicyConfig:
+        return PolicyConfig(
+            hidden_size=self.hidden_size,
+            n_layers=self.n_layers,
+            n_heads=self.n_heads,
+            ffn_size=self.ffn_size,
+            text_dim=int(clip.text_width),
+            view_dim=int(clip.embed_dim),
+        )
+
+    def teacher_probability(self, iteration: int) -> float:
+        f = min(1.0, iteration / self.teacher_decay_iterations)
+        return self.teacher_start + f * (self.teacher_end - self.teacher_start)
+
+
+def write_run_info(out: Path, config: Any, **extra: Any) -> Path:
+    """Write ``out/config.json``: the resolved config, versions and git revision."""
+    out.mkdir(parents=True, exist_ok=True)
+    info = {
+        "config": dataclasses.asdict(config),
+        "config_type": type(config).__name__,
+        "versions": read_versions(),
+        "git_revision": git_revision(),
+        **extra,
+    }
+    path = out / "config.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(info, indent=2, default=str))
+    os.replace(tmp, path)
+    return path
+
+
+def build_models(
+    clip: str,
+    waypoints: str | None = None,
+    hnr: str | None = None,
+    policy: PolicyModel | None = None,
+    device: str = "cpu",
+) -> NavigationModels:
+    """Load CLIP, the waypoint predictor and HNR from specs / checkpoint paths."""
+    from hnr_taichi.clip import ClipEncoder, load_clip
+
+    encoder = ClipEncoder(load_clip(clip, device=device))
+    wp = load_waypoint_predictor(waypoints) if waypoints else None
+    model = None
+    if hnr:
+        from hnr_taichi.model import HNR
+
+        model = HNR.load(hnr).eval()
+    return NavigationModels(encoder, policy, wp, model)  # type: ignore[arg-type]
+
+
+def load_policy_checkpoint(path: str | Path) -> tuple[PolicyModel, dict[str, Any]]:
+    """Load a policy checkpoint written by `train_policy`: ``(model in eval mode, meta)``;
+    ``meta`` has ``agent`` (AgentConfig fields), ``clip``, ``waypoints``, ``hnr``,
+    ``iteration``. Raises ValueError (naming the file) for another model's checkpoint."""
+    ckpt = load_checkpoint(path, expected_model=POLICY_MODEL_NAME)
+    try:
+        model = PolicyModel(PolicyConfig(**ckpt.config))
+        model.load_state_dict(ckpt.state["model"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
+        raise ValueError(f"checkpoint file {str(path)!r}: not a loadable policy ({exc})") from exc
+    meta = {k: v for k, v in ckpt.state.items() if k not in ("model", "optimizer")}
+    return model.eval(), meta
+
+
+class _Distributed:
+    """torch.distributed set-up under torchrun (world size 1 otherwise)."""
+
+    def __init__(self) -> None:
+        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.enabled = self.world_size > 1
+        if self.enabled and not torch.distributed.is_initialized():
+            backend = "nccl" if torch.cuda.is_available() else "gloo"
+            torch.distributed.init_process_group(backend)
+
+    def average_gradients(self, model: torch.nn.Module) -> None:
+        if not self.enabled:
+            return
+        for p in model.parameters():
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            torch.distributed.all_reduce(p.grad)
+            p.grad /= self.world_size
+
+    def broadcast(self, model: torch.nn.Module) -> None:
+        if self.enabled:
+            for t in model.state_dict().values():
+                torch.distributed.broadcast(t, 0)
+
+    def mean(self, values: list[float]) -> list[float]:
+        if not self.enabled:
+            return values
+        t = torch.tensor(values, dtype=torch.float64)
+        torch.distributed.all_reduce(t)
+        return (t / self.world_size).tolist()
+
+    def barrier(self) -> None:
+        if self.enabled:
+            torch.distributed.barrier()
+
+
+def _save(path: Path, model: PolicyModel, optim: torch.optim.Optimizer, cfg, iteration: int):
+    meta = {
+        "optimizer": optim.state_dict(),
+        "iteration": iteration,
+        "agent": dataclasses.asdict(cfg.agent_config()),
+        "clip": cfg.clip,
+        "waypoints": cfg.waypoints,
+        "hnr": cfg.hnr,
+        "train_config": dataclasses.asdict(cfg),
+    }
+    return save_policy(path, model, meta)
+
+
+def train_policy(
+    config: PolicyTrainConfig, on_iteration: Callable[[dict[str, Any]], None] | None = None
+) -> Path:
+    """Imitation training of the policy (see the module docstring).
+
+    Returns:
+        The path of the final policy checkpoint (``out/policy.pt``).
+    """
+    cfg = config
+    dist = _Distributed()
+    out = Path(cfg.out)
+    episodes = read_episodes(cfg.episodes)
+    ep_list = list(episodes)
+    if not ep_list:
+        raise ValueError(f"episodes: expected a file with episodes, got none in {cfg.episodes}")
+    worlds: dict[str, Any] = {}
+
+    def world(scene: str):
+        if scene not in worlds:
+            worlds[scene] = world_for_scene(scene, cfg.houses_dir)
+        return worlds[scene]
+
+    models = build_models(cfg.clip, cfg.waypoints, cfg.hnr)
+    torch.manual_seed(cfg.seed)
+    policy = PolicyModel(cfg.policy_config(models.clip))
+    models.policy = policy
+    optim = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = 0
+    ckpt_path = out / "checkpoint.pt"
+    if cfg.resume and ckpt_path.is_file():
+        ckpt = load_checkpoint(ckpt_path, expected_model=POLICY_MODEL_NAME)
+        if ckpt.config != dataclasses.asdict(policy.config):
+            raise ValueError(
+                f"resume: {ckpt_path} holds a policy of config {ckpt.config}, expected "
+                f"{dataclasses.asdict(policy.config)} (use another out folder or resume=False)"
+            )
+        policy.load_state_dict(ckpt.state["model"])
+        optim.load_state_dict(ckpt.state["optimizer"])
+        start = int(ckpt.state["iteration"])
+        logger.info("resumed from %s at iteration %d", ckpt_path, start)
+    dist.broadcast(policy)
+    rank0 = dist.rank == 0
+    if rank0:
+        write_run_info(out, cfg, world_size=dist.world_size, n_train_episodes=len(ep_list))
+    agent = LookaheadAgent(models, cfg.agent_config())
+    env_cfg = EnvConfig(resolution=cfg.resolution, render=True)
+    bar = None
+    if rank0 and cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.iterations, initial=start, desc=f"train {cfg.variant}", unit="it")
+    t_start = time.perf_counter()
+    iteration = start
+    log_path = out / "log.jsonl"
+    while iteration < cfg.iterations:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(_seed(cfg.seed, iteration, dist.rank))
+        picks = rng.choice(len(ep_list), size=min(cfg.batch_size, len(ep_list)), replace=False)
+        envs = []
+        for k in picks.tolist():
+            ep = ep_list[k]
+            try:
+                envs.append(VLNEnv(world(ep.scene_id), ep, env_cfg))
+            except ValueError as exc:
+                logger.warning("skipping training episode %s: %s", ep.episode_id, exc)
+        torch.manual_seed(_seed(cfg.seed, iteration, dist.rank, 1))
+        gen = torch.Generator().manual_seed(_seed(cfg.seed, iteration, dist.rank, 2))
+        policy.train()
+        p_teacher = cfg.teacher_probability(iteration)
+        optim.zero_grad(set_to_none=True)
+        if envs:
+            results, loss_sum, n_terms = agent.run(
+                envs, train=True, teacher_probability=p_teacher, generator=gen
+            )
+            loss = loss_sum / max(n_terms, 1)
+            if loss.requires_grad:
+                loss.backward()
+        else:
+            results, loss = [], torch.zeros(())
+        dist.average_gradients(policy)
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip))
+        optim.step()
+        iteration += 1
+        valid = [r.metrics for r in results if hasattr(r.metrics, "sr")]
+        sr = float(np.mean([m.sr for m in valid])) if valid else 0.0
+        spl = float(np.mean([m.spl for m in valid])) if valid else 0.0
+        loss_v, sr, spl = dist.mean([float(loss.detach()), sr, spl])
+        row = {
+            "iteration": iteration,
+            "loss": loss_v,
+            "teacher_probability": p_teacher,
+            "train_sr": sr,
+            "train_spl": spl,
+            "grad_norm": grad_norm,
+            "seconds": time.perf_counter() - t0,
+        }
+        if rank0:
+            with log_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss_v:.3f}", sr=f"{sr:.2f}")
+        if on_iteration is not None:
+            on_iteration(row)
+        out_of_time = (
+            cfg.max_minutes is not None
+            and (time.perf_counter() - t_start) / 60.0 >= cfg.max_minutes
+        )
+        if rank0 and (iteration % cfg.checkpoint_every == 0 or iteration == cfg.iterations):
+            _save(ckpt_path, policy, optim, cfg, iteration)
+        if out_of_time:
+            if rank0:
+                _save(ckpt_path, policy, optim, cfg, iteration)
+            logger.warning(
+                "max_minutes=%s spent after iteration %d of %d: checkpointed; run again to resume",
+                cfg.max_minutes,
+                iteration,
+                cfg.iterations,
+            )
+            break
+    if bar is not None:
+        bar.close()
+    final = out / "policy.pt"
+    if rank0:
+        _save(final, policy, optim, cfg, iteration)
+    dist.barrier()
+    return final
+
+
+# ----------------------------------------------------------------------------- waypoints
+
+
+@dataclass(frozen=True)
+class WaypointTrainConfig:
+    """Settings of `train_waypoints`."""
+
+    out: str = "runs/waypoints"  # run folder
+    train_scenes: tuple[str, ...] = tuple(f"house_s{s}_r6" for s in range(100, 108))  # houses
+    train_houses_dir: str | None = None  # specs of the train houses (None: regenerate by seed)
+    val_scenes: tuple[str, ...] = tuple(f"house_s{s}_r6" for s in range(1000, 1004))  # held out
+    val_houses_dir: str | None = "assets/episodes/houses"  # specs of the held-out houses
+    samples_per_house: int = 120  # training panoramas per train house
+    val_samples_per_house: int = 40  # evaluation panoramas per held-out house
+    resolution: int = 112  # depth view side (as the agent's panoramas)
+    epochs: int = 15  # passes over the training panoramas
+    batch_size: int = 16  # panoramas per optimiser step
+    lr: float = 1e-3  # AdamW learning rate
+    seed: int = 0  # seed of the points, headings and initialisation
+    threshold: float = 0.3  # NMS threshold used for the recall
+    max_minutes: float | None = None  # stop training when spent (the model is still saved)
+    progress: bool = True  # tqdm progress bars
+
+    def __post_init__(self) -> None:
+        for name in (
+            "samples_per_house",
+            "val_samples_per_house",
+            "resolution",
+            "epochs",
+            "batch_size",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+        if not self.train_scenes:
+            raise ValueError("train_scenes: expected at least one house, got none")
+        object.__setattr__(self, "train_scenes", tuple(self.train_scenes))
+        object.__setattr__(self, "val_scenes", tuple(self.val_scenes))
+
+
+def _waypoint_data(scenes, houses_dir, n_per, resolution, seed, progress, desc):
+    from vln_policy.agent import free_distances
+
+    depths, frees = [], []
+    it = scenes
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(scenes, desc=desc, unit="house")
+    for h, scene in enumerate(it):
+        world = world_for_scene(scene, houses_dir)
+        rng = np.random.default_rng(_seed(seed, h))
+        pts = world.sample_navigable_point(rng, n_per)
+        heads = rng.uniform(-math.pi, math.pi, n_per)
+        frees.append(free_distances(world, pts, heads))
+        for p, hd in zip(pts, heads, strict=True):
+            r = world.render_panorama(p, float(hd), resolution=resolution, ids=False)
+            depths.append(torch.from_numpy(r.depth).half())
+    return torch.stack(depths), torch.from_numpy(np.concatenate(frees))
+
+
+def evaluate_waypoints(
+    model: WaypointPredictor, depth: torch.Tensor, free: torch.Tensor, threshold: float = 0.3
+) -> dict[str, float]:
+    """Recall of navigable directions (targets from ``free`` ``[n, 120]``) and mean
+    candidates per panorama of ``model`` on depth ``[n, 12, H, W]``."""
+    model.eval()
+    targets = waypoint_targets(free)
+    preds = []
+    with torch.no_grad():
+        for s in range(0, len(depth), 32):
+            preds.append(model.predict(depth[s : s + 32].float(), threshold=threshold))
+    angles = torch.cat([p.angles for p in preds])
+    mask = torch.cat([p.mask for p in preds])
+    rec = waypoint_recall(angles, mask, targets.angles, targets.mask)
+    return {
+        "recall": rec.recall,
+        "n_hit": rec.n_hit,
+        "n_total": rec.n_total,
+        "candidates_per_panorama": float(mask.float().sum(1).mean()),
+    }
+
+
+def train_waypoints(config: WaypointTrainConfig) -> tuple[Path, dict[str, float]]:
+    """Train a `WaypointPredictor` on the world's depth with occupancy-grid targets.
+
+    Returns:
+        ``(checkpoint path out/waypoints.pt, held-out metrics)``; the metrics are also written
+        to ``out/metrics.json``.
+    """
+    cfg = config
+    out = Path(cfg.out)
+    write_run_info(out, cfg)
+    t0 = time.perf_counter()
+    d_tr, f_tr = _waypoint_data(
+        cfg.train_scenes,
+        cfg.train_houses_dir,
+        cfg.samples_per_house,
+        cfg.resolution,
+        cfg.seed,
+        cfg.progress,
+        "train panoramas",
+    )
+    d_va, f_va = _waypoint_data(
+        cfg.val_scenes,
+        cfg.val_houses_dir,
+        cfg.val_samples_per_house,
+        cfg.resolution,
+        cfg.seed + 1,
+        cfg.progress,
+        "held-out panoramas",
+    )
+    t_data = time.perf_counter() - t0
+    heat_tr = waypoint_targets(f_tr).heatmap
+    torch.manual_seed(cfg.seed)
+    model = WaypointPredictor(WaypointPredictorConfig())
+    optim = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    log = (out / "log.jsonl").open("a")
+    t1 = time.perf_counter()
+    n = len(d_tr)
+    steps = 0
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = torch.randperm(n, generator=gen)
+        total = 0.0
+        for s in range(0, n, cfg.batch_size):
+            idx = order[s : s + cfg.batch_size]
+            depth = d_tr[idx].float()
+            heat = heat_tr[idx]
+            if torch.rand((), generator=gen) < 0.5:  # mirror augmentation: flip the panorama
+                depth = depth.flip(-1)
+                depth = torch.cat([depth[:, :1], depth[:, 1:].flip(1)], dim=1)
+                heat = torch.cat([heat[:, :1], heat[:, 1:].flip(1)], dim=1)
+            loss = waypoint_loss(model(depth), heat)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            total += float(loss.detach()) * len(idx)
+            steps += 1
+        val = evaluate_waypoints(model, d_va, f_va, cfg.threshold)
+        row = {"epoch": epoch + 1, "loss": total / n, **{f"val_{k}": v for k, v in val.items()}}
+        log.write(json.dumps(row) + "\n")
+        log.flush()
+        logger.info("waypoints epoch %d: %s", epoch + 1, row)
+        if cfg.max_minutes is not None and (time.perf_counter() - t1) / 60 >= cfg.max_minutes:
+            logger.warning("max_minutes spent after epoch %d of %d", epoch + 1, cfg.epochs)
+            break
+    log.close()
+    metrics = evaluate_waypoints(model, d_va, f_va, cfg.threshold)
+    metrics.update(
+        {
+            "train_panoramas": n,
+            "heldout_panoramas": len(d_va),
+            "epochs_done": epoch + 1,
+            "optimizer_steps": steps,
+            "data_seconds": t_data,
+            "train_seconds": time.perf_counter() - t1,
+        }
+    )
+    path = save_waypoint_predictor(out / "waypoints.pt", model, {"metrics": metrics})
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return path, metrics
