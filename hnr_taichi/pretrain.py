@@ -1,0 +1,785 @@
+"""HNR pre-training on synthetic training houses (PAPER.md, step 5).
+
+The protocol: an episode starts at a random viewpoint of a training house and moves at random
+to navigable candidates, at most ``max_episode_steps`` steps. At every step the agent's 12-view
+panorama is CLIP-encoded (grid features) and lifted into the feature cloud; up to
+``n_candidates`` unvisited candidates get a future view at a random heading, HNR renders it,
+and ``n_regions`` random regions are supervised by CLIP embeddings of crops of the real future
+view, plus the whole-view embedding (L_view) and, through the RGB-D branch, colour and depth
+(L_rgbd).
+
+Viewpoints: each house gets a fixed set of navigable viewpoints (at least ``node_spacing``
+apart); candidates of a viewpoint are the viewpoints ``min_move`` to ``max_move`` metres away
+along a straight navigable segment. The panoramas at viewpoints (CLIP grid features, depth,
+embeddings, RGB points) are the expensive part and are cached per viewpoint; the future views
+(random headings) are rendered and encoded fresh at every step.
+
+Runs as one process or under ``torchrun`` (DistributedDataParallel, gloo on the CPU): every rank
+walks its own houses, gradients are averaged. Checkpoints hold the model, the optimizer, the
+step and every rank's RNG and episode state, so ``resume`` continues exactly.
+
+Example:
+    >>> cfg = PretrainConfig(run_dir="runs/hnr", clip="random", steps=100)
+    >>> result = pretrain(cfg)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from . import geometry
+from .checkpoint import git_revision, load_checkpoint, read_versions
+from .feature_cloud import FeatureCloud, RGBPointCloud, lift_features
+from .model import HNR, HNRConfig
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "Batch",
+    "HouseViews",
+    "PretrainConfig",
+    "PretrainResult",
+    "EpisodeSampler",
+    "build_clip_encoder",
+    "build_model",
+    "export_model",
+    "pretrain",
+]
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint.pt"
+_MODEL_PRESETS = ("small", "paper")
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Settings of :func:`pretrain` (one field per command-line option of ``hnr-pretrain``)."""
+
+    run_dir: str = "runs/hnr_pretrain"  # output folder: config, versions, log.jsonl, checkpoint
+    clip: str = "synthetic"  # CLIP weights for load_clip: "synthetic", "random", a path, ARCH:TAG
+    clip_seed: int = 0  # seed of random CLIP weights (clip == "random" only)
+    model: str = "small"  # HNR preset: "small" (CPU) or "paper"
+    use_pos_embedding: bool = True  # relative positional embedding q_k (False: the ablation)
+    k_neighbors: int = 4  # K nearest features per ray sample
+    n_samples: int | None = None  # uniform samples per ray (None: the preset's)
+    precision: str = "fp32"  # "fp32" or "bf16" (autocast for the MLPs and transformers)
+    train_seed: int = 1000  # first training house seed (houses train_seed .. + n_houses - 1)
+    n_houses: int = 8  # training houses (split across ranks)
+    n_rooms: int = 4  # rooms per generated house
+    nodes_per_house: int = 32  # viewpoints per house (their panoramas are cached)
+    node_spacing: float = 0.5  # minimum distance between viewpoints, metres
+    min_move: float = 1.0  # nearest candidate distance, metres
+    max_move: float = 3.0  # farthest candidate distance, metres
+    max_episode_steps: int = 15  # steps per episode (the paper: at most 15)
+    n_candidates: int = 4  # future views per step (unvisited candidates, random headings)
+    n_regions: int = 8  # supervised regions per future view
+    render_resolution: int = 224  # side of the rendered views (CLIP resizes to its input)
+    rgbd_resolution: int = 16  # side of the RGB-D image rendered per future view (0: no L_rgbd)
+    rgb_stride: int = 8  # pixel stride when lifting the RGB point cloud of a panorama
+    steps: int = 1000  # optimizer steps (one navigation step per rank each)
+    lr: float = 1e-4  # AdamW learning rate
+    weight_decay: float = 0.01  # AdamW weight decay
+    grad_clip: float = 5.0  # gradient-norm clip (0: off)
+    seed: int = 0  # seed of the model init, the episodes and dropout
+    log_every: int = 10  # steps between JSONL log records
+    checkpoint_every: int = 100  # steps between checkpoints (and one at the end)
+    time_budget_min: float | None = None  # stop and checkpoint after this many minutes
+    resume: bool = False  # continue from run_dir/checkpoint.pt (exactly)
+    threads: int = 0  # torch threads per process (0: leave torch's default)
+    progress: bool = True  # tqdm progress bar on rank 0 (command line only)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.run_dir, str) or not self.run_dir:
+            raise ValueError(f"run_dir: expected a non-empty path, got {self.run_dir!r}")
+        if not isinstance(self.clip, str) or not self.clip:
+            raise ValueError(f"clip: expected a non-empty weights spec, got {self.clip!r}")
+        if self.model not in _MODEL_PRESETS:
+            raise ValueError(f"model: expected one of {_MODEL_PRESETS}, got {self.model!r}")
+        ints = {
+            "k_neighbors": 1,
+            "n_houses": 1,
+            "n_rooms": 1,
+            "nodes_per_house": 2,
+            "max_episode_steps": 1,
+            "n_candidates": 1,
+            "n_regions": 1,
+            "render_resolution": 8,
+            "rgbd_resolution": 0,
+            "rgb_stride": 1,
+            "steps": 0,
+            "log_every": 1,
+            "checkpoint_every": 1,
+            "threads": 0,
+        }
+        for name, minimum in ints.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
+        for name in ("clip_seed", "train_seed", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name}: expected an int >= 0, got {value!r}")
+        if self.n_samples is not None and (
+            isinstance(self.n_samples, bool)
+            or not isinstance(self.n_samples, int)
+            or self.n_samples < 1
+        ):
+            raise ValueError(f"n_samples: expected None or an int >= 1, got {self.n_samples!r}")
+        for name in ("node_spacing", "min_move", "max_move", "lr"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        for name in ("weight_decay", "grad_clip"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected a number >= 0, got {value!r}")
+        if self.max_move <= self.min_move:
+            raise ValueError(
+                f"max_move: expected more than min_move = {self.min_move}, got {self.max_move}"
+            )
+        if self.rgbd_resolution and self.render_resolution % self.rgbd_resolution:
+            raise ValueError(
+                f"rgbd_resolution: expected a divisor of render_resolution = "
+                f"{self.render_resolution}, got {self.rgbd_resolution}"
+            )
+        if self.time_budget_min is not None and not (
+            isinstance(self.time_budget_min, (int, float)) and self.time_budget_min > 0
+        ):
+            raise ValueError(
+                f"time_budget_min: expected None or minutes > 0, got {self.time_budget_min!r}"
+            )
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision: expected 'fp32' or 'bf16', got {self.precision!r}")
+
+    def model_config(self) -> HNRConfig:
+        """The :class:`HNRConfig` this run trains."""
+        preset = HNRConfig.small if self.model == "small" else HNRConfig.paper
+        overrides: dict[str, Any] = {
+            "use_pos_embedding": self.use_pos_embedding,
+            "k_neighbors": self.k_neighbors,
+            "precision": self.precision,
+        }
+        if self.n_samples is not None:
+            overrides["n_samples"] = self.n_samples
+        return preset(**overrides)
+
+    def house_seeds(self) -> list[int]:
+        """Seeds of all training houses (every rank takes every ``world_size``-th one)."""
+        return list(range(self.train_seed, self.train_seed + self.n_houses))
+
+
+# ----------------------------------------------------------------------------- CLIP / model
+
+
+def build_clip_encoder(spec: str, seed: int = 0, batch_size: int = 64) -> Any:
+    """A frozen :class:`hnr_taichi.clip.ClipEncoder` for ``spec`` (see ``load_clip``)."""
+    from .clip import ClipEncoder, load_clip
+
+    return ClipEncoder(load_clip(spec, seed=seed), batch_size=batch_size)
+
+
+def build_model(cfg: PretrainConfig, feature_dim: int, grid_size: int) -> HNR:
+    """An HNR of ``cfg``'s preset sized for the CLIP encoder (``D``, grid side)."""
+    hnr_cfg = dataclasses.replace(cfg.model_config(), feature_dim=feature_dim, grid_size=grid_size)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        return HNR(hnr_cfg)
+
+
+# ----------------------------------------------------------------------------- viewpoints
+
+
+@dataclass
+class _NodeObservation:
+    cloud: FeatureCloud  # lifted grid features of the 12 views (float16 features)
+    embeddings: torch.Tensor  # [12, D] whole-view embeddings
+    rgb_positions: torch.Tensor  # [n, 3] RGB points (float32)
+    rgb_colours: torch.Tensor  # [n, 3] in [0, 1]
+
+
+class HouseViews:
+    """One training (or held-out) house: its world, viewpoints, candidate graph and the cached
+    CLIP encodings of the panoramas at its viewpoints.
+
+    Viewpoints and headings depend on the house seed only (not on the training RNG), so caches
+    rebuilt after a resume are identical.
+    """
+
+    def __init__(
+        self,
+        seed: int,
+        cfg: PretrainConfig,
+        encoder: Any,
+        world: Any | None = None,
+    ) -> None:
+        from .world import World
+
+        self.seed = int(seed)
+        self.cfg = cfg
+        self.encoder = encoder
+        self.world = world if world is not None else World.from_seed(self.seed, cfg.n_rooms)
+        rng = np.random.default_rng([self.seed, 7919])
+        self.nodes = self._sample_nodes(rng)
+        self.headings = rng.uniform(0.0, 2.0 * math.pi, len(self.nodes))
+        self.neighbors = self._build_graph()
+        self.starts = [i for i, nb in enumerate(self.neighbors) if len(nb)]
+        if not self.starts:
+            raise ValueError(
+                f"house seed {self.seed}: no two viewpoints {cfg.min_move}-{cfg.max_move} m "
+                f"apart along a navigable segment; try more nodes_per_house"
+            )
+        self._cache: dict[int, _NodeObservation] = {}
+
+    def _sample_nodes(self, rng: np.random.Generator) -> np.ndarray:
+        cfg = self.cfg
+        pool = self.world.sample_navigable_point(rng, 20 * cfg.nodes_per_house)
+        kept: list[np.ndarray] = []
+        for p in pool:
+            if all(np.linalg.norm(p[:2] - q[:2]) >= cfg.node_spacing for q in kept):
+                kept.append(p)
+                if len(kept) == cfg.nodes_per_house:
+                    break
+        return np.stack(kept)
+
+    def _build_graph(self) -> list[np.ndarray]:
+        cfg = self.cfg
+        occ = self.world.occupancy
+        xy = self.nodes[:, :2]
+        dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+        out: list[list[int]] = [[] for _ in range(len(xy))]
+        for i in range(len(xy)):
+            for j in range(i + 1, len(xy)):
+                if cfg.min_move <= dist[i, j] <= cfg.max_move and occ.segment_navigable(
+                    xy[i], xy[j]
+                ):
+                    out[i].append(j)
+                    out[j].append(i)
+        return [np.asarray(sorted(o), np.int64) for o in out]
+
+    def panorama_poses(self, node: int) -> torch.Tensor:
+        """``[12, 4, 4]`` camera-to-world of the panorama at viewpoint ``node``."""
+        return geometry.panorama_poses(
+            torch.as_tensor(self.nodes[node], dtype=torch.float64),
+            torch.as_tensor(float(self.headings[node]), dtype=torch.float64),
+        ).to(torch.float32)
+
+    def observe(self, node: int) -> _NodeObservation:
+        """The (cached) CLIP encoding and lifted cloud of the panorama at ``node``."""
+        obs = self._cache.get(node)
+        if obs is not None:
+            return obs
+        cfg = self.cfg
+        res = cfg.render_resolution
+        pano = self.world.render_panorama(
+            self.nodes[node], float(self.headings[node]), resolution=res, ids=False
+        )
+        feats = self.encoder.encode_views(torch.from_numpy(pano.rgb))
+        poses = self.panorama_poses(node)
+        g = feats.grid.shape[1]
+        depth = torch.from_numpy(pano.depth)
+        if res % g == 0:
+            depth = geometry.downsize_depth(depth, g, g)
+        cloud = lift_features(feats.grid, depth, poses, step=0)
+        cloud.features = cloud.features.to(torch.float16)
+        s = cfg.rgb_stride
+        rgb_pos, rgb_col = _lift_rgb(pano.rgb[:, ::s, ::s], pano.depth[:, ::s, ::s], poses)
+        obs = _NodeObservation(cloud, feats.embedding, rgb_pos, rgb_col)
+        self._cache[node] = obs
+        return obs
+
+    def path_clouds(self, path: Sequence[int]) -> tuple[FeatureCloud, RGBPointCloud]:
+        """The feature cloud and RGB cloud of the panoramas observed along ``path``."""
+        obs = [self.observe(n) for n in path]
+        feats = torch.cat([o.cloud.features for o in obs]).float()
+        cloud = FeatureCloud(
+            feats,
+            torch.cat([o.cloud.positions for o in obs]),
+            torch.cat([o.cloud.yaw for o in obs]),
+            torch.cat([o.cloud.size for o in obs]),
+            torch.cat([torch.full_like(o.cloud.step, t) for t, o in enumerate(obs)]),
+        )
+        rgb = RGBPointCloud(
+            torch.cat([o.rgb_positions for o in obs]), torch.cat([o.rgb_colours for o in obs])
+        )
+        return cloud, rgb
+
+
+def _lift_rgb(
+    rgb: np.ndarray, depth: np.ndarray, poses: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lift strided RGB-D views to points ``[n, 3]`` and colours ``[n, 3]`` (valid pixels)."""
+    pts, valid = geometry.lift_depth(torch.from_numpy(np.ascontiguousarray(depth)), poses, 90.0)
+    col = torch.from_numpy(np.ascontiguousarray(rgb)).float() / 255.0
+    mask = valid.reshape(-1)
+    return pts.reshape(-1, 3)[mask].float().contiguous(), col.reshape(-1, 3)[mask].contiguous()
+
+
+# ----------------------------------------------------------------------------- episodes
+
+
+@dataclass
+class Batch:
+    """One navigation step's supervision (future views at ``n_views`` candidates)."""
+
+    cloud: FeatureCloud  # the agent's feature cloud so far
+    rgb_cloud: RGBPointCloud  # RGB points of the observed panoramas
+    poses: torch.Tensor  # [n_views, 4, 4] future-view cameras
+    target_views: torch.Tensor  # [n_views, D] CLIP embeddings of the real future views
+    target_regions: torch.Tensor  # [n_views, n_regions_total, D] crop embeddings (0 if unused)
+    region_mask: torch.Tensor  # [n_views, n_regions_total] bool: supervised regions
+    target_rgb: torch.Tensor | None  # [n_views, r, r, 3] in [0, 1]
+    target_depth: torch.Tensor | None  # [n_views, r, r] metres
+    house: int  # house seed
+    n_points: int  # points of the feature cloud
+
+
+class EpisodeSampler:
+    """Random-walk episodes over the viewpoints of a rank's houses (seeded, resumable)."""
+
+    def __init__(
+        self,
+        cfg: PretrainConfig,
+        encoder: Any,
+        house_seeds: Sequence[int],
+        rng_seed: Sequence[int],
+    ) -> None:
+        if not house_seeds:
+            raise ValueError("house_seeds: expected at least one training house for this rank")
+        self.cfg = cfg
+        self.encoder = encoder
+        self.house_seeds = list(house_seeds)
+        self.rng = np.random.default_rng(list(rng_seed))
+        self._houses: dict[int, HouseViews] = {}
+        self.episode: dict[str, Any] | None = None  # {"house": i, "path": [...], "t": int}
+        self.view_sum: torch.Tensor | None = None
+        self.region_sum: torch.Tensor | None = None
+        self.view_count = 0
+        self.region_count = 0
+
+    def house(self, index: int) -> HouseViews:
+        if index not in self._houses:
+            self._houses[index] = HouseViews(self.house_seeds[index], self.cfg, self.encoder)
+        return self._houses[index]
+
+    # ---- state for exact resume
+    def state_dict(self) -> dict[str, Any]:
+        def t(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x.clone()
+
+        return {
+            "house_seeds": list(self.house_seeds),
+            "rng": self.rng.bit_generator.state,
+            "episode": None if self.episode is None else dict(self.episode),
+            "view_sum": t(self.view_sum),
+            "region_sum": t(self.region_sum),
+            "view_count": self.view_count,
+            "region_count": self.region_count,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if list(state["house_seeds"]) != self.house_seeds:
+            raise ValueError(
+                f"state: saved for houses {state['house_seeds']}, this sampler has "
+                f"{self.house_seeds}"
+            )
+        self.rng.bit_generator.state = state["rng"]
+        self.episode = None if state["episode"] is None else dict(state["episode"])
+        if self.episode is not None:
+            self.episode["path"] = [int(p) for p in self.episode["path"]]
+        self.view_sum = state["view_sum"]
+        self.region_sum = state["region_sum"]
+        self.view_count = int(state["view_count"])
+        self.region_count = int(state["region_count"])
+
+    # ---- sampling
+    def _new_episode(self) -> None:
+        h = int(self.rng.integers(len(self.house_seeds)))
+        house = self.house(h)
+        start = int(house.starts[int(self.rng.integers(len(house.starts)))])
+        self.episode = {"house": h, "path": [start], "t": 0}
+
+    def next_batch(self) -> Batch:
+        """The next step's batch; moves the agent to a random candidate afterwards."""
+        cfg = self.cfg
+        for _ in range(10_000):
+            if self.episode is None or self.episode["t"] >= cfg.max_episode_steps:
+                self._new_episode()
+            ep = self.episode
+            house = self.house(ep["house"])
+            node = ep["path"][-1]
+            visited = set(ep["path"])
+            cands = [int(j) for j in house.neighbors[node] if int(j) not in visited]
+            if not cands:
+                self.episode = None
+                continue
+            n = min(cfg.n_candidates, len(cands))
+            pick = [cands[i] for i in self.rng.choice(len(cands), size=n, replace=False)]
+            yaws = self.rng.uniform(0.0, 2.0 * math.pi, size=n)
+            batch = self._make_batch(house, ep["path"], pick, yaws)
+            ep["path"].append(int(pick[int(self.rng.integers(n))]))
+            ep["t"] += 1
+            return batch
+        raise RuntimeError("no episode with candidates found in 10000 tries")
+
+    def _make_batch(
+        self, house: HouseViews, path: Sequence[int], pick: Sequence[int], yaws: np.ndarray
+    ) -> Batch:
+        cfg = self.cfg
+        res = cfg.render_resolution
+        cloud, rgb_cloud = house.path_clouds(path)
+        positions = house.nodes[list(pick)]
+        real = house.world.render_views(positions, yaws, resolution=res, ids=False)
+        cam = positions.copy()
+        cam[:, 2] += geometry.CAMERA_HEIGHT
+        poses = geometry.camera_to_world(torch.from_numpy(cam), torch.from_numpy(yaws)).float()
+        rgb = torch.from_numpy(real.rgb)
+        target_views = self.encoder.image_embeddings(rgb)
+        gh, gw = self.encoder.grid_size
+        n_cells = gh * gw
+        n_views = len(pick)
+        k = min(cfg.n_regions, n_cells)
+        cells = np.stack([self.rng.choice(n_cells, size=k, replace=False) for _ in range(n_views)])
+        from .clip import grid_cell_boxes
+
+        boxes = grid_cell_boxes(res, res, gh, gw)[torch.from_numpy(cells.reshape(-1))]
+        view_index = torch.arange(n_views).repeat_interleave(k)
+        crops = self.encoder.crop_embeddings(rgb, boxes, view_index)
+        d = crops.shape[-1]
+        target_regions = torch.zeros(n_views, n_cells, d)
+        mask = torch.zeros(n_views, n_cells, dtype=torch.bool)
+        rows = view_index
+        cols = torch.from_numpy(cells.reshape(-1))
+        target_regions[rows, cols] = crops
+        mask[rows, cols] = True
+        target_rgb = target_depth = None
+        if cfg.rgbd_resolution:
+            r = cfg.rgbd_resolution
+            x = rgb.permute(0, 3, 1, 2).float() / 255.0
+            target_rgb = F.interpolate(x, size=(r, r), mode="area").permute(0, 2, 3, 1)
+            target_depth = geometry.downsize_depth(torch.from_numpy(real.depth), r, r).float()
+        # running sums for the "mean training embedding" baseline of hnr-eval
+        vs = F.normalize(target_views, dim=-1).sum(0)
+        rs = F.normalize(crops, dim=-1).sum(0)
+        self.view_sum = vs if self.view_sum is None else self.view_sum + vs
+        self.region_sum = rs if self.region_sum is None else self.region_sum + rs
+        self.view_count += n_views
+        self.region_count += int(crops.shape[0])
+        return Batch(
+            cloud=cloud,
+            rgb_cloud=rgb_cloud,
+            poses=poses,
+            target_views=target_views,
+            target_regions=target_regions,
+            region_mask=mask,
+            target_rgb=target_rgb,
+            target_depth=target_depth,
+            house=house.seed,
+            n_points=len(cloud),
+        )
+
+
+# ----------------------------------------------------------------------------- training
+
+
+class _StepModule(nn.Module):
+    """What DistributedDataParallel wraps: one step's renders of the future views."""
+
+    def __init__(self, hnr: HNR, rgbd_resolution: int) -> None:
+        super().__init__()
+        self.hnr = hnr
+        self.rgbd_resolution = rgbd_resolution
+
+    def forward(
+        self, cloud: FeatureCloud, rgb_cloud: RGBPointCloud, poses: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
+        prepared = self.hnr.prepare(cloud)
+        out = self.hnr.render(prepared, poses)
+        if not self.rgbd_resolution:
+            return out.regions, out.views
+        rgbd = self.hnr.render_rgbd(prepared, rgb_cloud, poses, resolution=self.rgbd_resolution)
+        return out.regions, out.views, rgbd.rgb, rgbd.depth
+
+
+@dataclass
+class PretrainResult:
+    """What :func:`pretrain` returns."""
+
+    model: HNR
+    step: int
+    checkpoint: Path
+    losses: dict[str, float] = field(default_factory=dict)  # last logged means
+    minutes: float = 0.0
+    stopped_by_budget: bool = False
+
+
+def _dist_info() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def _write_run_files(cfg: PretrainConfig, hnr_cfg: HNRConfig, run_dir: Path, world: int) -> None:
+    _write_json_atomic(
+        run_dir / "config.json",
+        {"pretrain": dataclasses.asdict(cfg), "model": hnr_cfg.to_dict()},
+    )
+    _write_json_atomic(
+        run_dir / "versions.json",
+        {
+            "versions": read_versions(),
+            "git_revision": git_revision(),
+            "argv": sys.argv,
+            "world_size": world,
+            "torch_threads": torch.get_num_threads(),
+        },
+    )
+
+
+def _gather(obj: Any, world: int) -> list[Any]:
+    if world == 1:
+        return [obj]
+    import torch.distributed as dist
+
+    out: list[Any] = [None] * world
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def _embedding_means(rank_states: list[dict[str, Any]]) -> dict[str, Any]:
+    def mean(key: str, count: str) -> torch.Tensor | None:
+        sums = [s[key] for s in rank_states if s[key] is not None]
+        n = sum(int(s[count]) for s in rank_states)
+        if not sums or n == 0:
+            return None
+        return torch.stack(sums).sum(0) / n
+
+    return {
+        "mean_view_embedding": mean("view_sum", "view_count"),
+        "mean_region_embedding": mean("region_sum", "region_count"),
+        "n_views": sum(int(s["view_count"]) for s in rank_states),
+    }
+
+
+def _save(
+    path: Path,
+    model: HNR,
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    sampler: EpisodeSampler,
+    cfg: PretrainConfig,
+    rank: int,
+    world: int,
+) -> None:
+    """Gather every rank's state and write the checkpoint on rank 0 (collective call)."""
+    state = {"sampler": sampler.state_dict(), "torch_rng": torch.get_rng_state()}
+    states = _gather(state, world)
+    if rank != 0:
+        return
+    model.save(
+        path,
+        extra={"pretrain_config": dataclasses.asdict(cfg), "clip": cfg.clip},
+        optimizer=optimizer.state_dict(),
+        step=step,
+        world_size=world,
+        rank_states=states,
+        stats=_embedding_means([s["sampler"] for s in states]),
+    )
+
+
+def pretrain(
+    cfg: PretrainConfig,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+    encoder: Any | None = None,
+) -> PretrainResult:
+    """Run (or resume) HNR pre-training; see the module docstring.
+
+    Under ``torchrun`` call it after ``torch.distributed.init_process_group`` (the command line
+    does); every rank runs it. ``progress(record)`` is called on rank 0 after every step with
+    ``{"step", "loss", "views_per_s", ...}``.
+
+    Returns:
+        :class:`PretrainResult` (the unwrapped model, the last step, the checkpoint path).
+    """
+    if not isinstance(cfg, PretrainConfig):
+        raise TypeError(f"cfg: expected a PretrainConfig, got {type(cfg).__name__}")
+    import torch.distributed as dist
+
+    rank, world = _dist_info()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    seeds = cfg.house_seeds()[rank::world]
+    if not seeds:
+        raise ValueError(
+            f"n_houses: expected at least one house per rank ({world} ranks), got {cfg.n_houses}"
+        )
+    run_dir = Path(cfg.run_dir)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    if encoder is None:
+        encoder = build_clip_encoder(cfg.clip, cfg.clip_seed)
+    gh, gw = encoder.grid_size
+    if gh != gw:
+        raise ValueError(f"clip: expected a square grid, got {gh} x {gw}")
+    model = build_model(cfg, encoder.embed_dim, gh)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sampler = EpisodeSampler(cfg, encoder, seeds, (cfg.seed, rank))
+    torch.manual_seed(cfg.seed * 1000 + rank)  # dropout
+    step = 0
+    if cfg.resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"resume: no checkpoint at {str(ckpt_path)!r}")
+        ckpt = load_checkpoint(ckpt_path, expected_model="hnr")
+        saved_cfg = HNRConfig.from_dict(dict(ckpt.config))
+        if saved_cfg != model.cfg:
+            raise ValueError(
+                f"resume: checkpoint {str(ckpt_path)!r} has another model config "
+                f"({saved_cfg}) than this run ({model.cfg})"
+            )
+        if int(ckpt.state["world_size"]) != world:
+            raise ValueError(
+                f"resume: checkpoint {str(ckpt_path)!r} was written by "
+                f"{ckpt.state['world_size']} processes, this run has {world}"
+            )
+        model.load_state_dict(ckpt.state["model"])
+        optimizer.load_state_dict(ckpt.state["optimizer"])
+        step = int(ckpt.state["step"])
+        mine = ckpt.state["rank_states"][rank]
+        sampler.load_state_dict(mine["sampler"])
+        torch.set_rng_state(mine["torch_rng"])
+        logger.info("resumed from %s at step %d", ckpt_path, step)
+    if rank == 0:
+        _write_run_files(cfg, model.cfg, run_dir, world)
+    net: nn.Module = _StepModule(model, cfg.rgbd_resolution)
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
+    model.train()
+    log_path = run_dir / "log.jsonl"
+    start_time = time.monotonic()
+    window: dict[str, list[float]] = {}
+    window_views = 0
+    window_start = time.monotonic()
+    last: dict[str, float] = {}
+    stopped_by_budget = False
+    while step < cfg.steps:
+        batch = sampler.next_batch()
+        outputs = net(batch.cloud, batch.rgb_cloud, batch.poses)
+        regions, views = outputs[0], outputs[1]
+        n_views = regions.shape[0]
+        terms: dict[str, Any] = {
+            "pred_regions": regions.reshape(n_views, -1, regions.shape[-1]),
+            "target_regions": batch.target_regions,
+            "region_mask": batch.region_mask,
+            "pred_views": views,
+            "target_views": batch.target_views,
+        }
+        if cfg.rgbd_resolution:
+            terms.update(
+                pred_rgb=outputs[2],
+                target_rgb=batch.target_rgb,
+                pred_depth=outputs[3],
+                target_depth=batch.target_depth,
+            )
+        losses = model.losses(**terms)
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        step += 1
+        window_views += n_views
+        with torch.no_grad():
+            cos = F.cosine_similarity(views.float(), batch.target_views, dim=-1).mean()
+        for key in ("total", "region", "view", "rgb", "depth"):
+            window.setdefault(key, []).append(float(losses[key].detach()))
+        window.setdefault("view_cos", []).append(float(cos))
+        elapsed = time.monotonic() - start_time
+        over = cfg.time_budget_min is not None and elapsed > 60.0 * cfg.time_budget_min
+        if world > 1:
+            flag = torch.tensor([1.0 if over else 0.0])
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            over = bool(flag.item() > 0)
+        if rank == 0 and progress is not None:
+            progress(
+                {
+                    "step": step,
+                    "loss": float(losses["total"].detach()),
+                    "view_cos": float(cos),
+                    "views_per_s": window_views
+                    * world
+                    / max(1e-9, time.monotonic() - window_start),
+                }
+            )
+        if step % cfg.log_every == 0 or step == cfg.steps or over:
+            now = time.monotonic()
+            last = {k: float(np.mean(v)) for k, v in window.items()}
+            record = {
+                "step": step,
+                **last,
+                "views_per_s": window_views * world / max(1e-9, now - window_start),
+                "steps_per_s": len(window["total"]) / max(1e-9, now - window_start),
+                "n_points": batch.n_points,
+                "elapsed_s": elapsed,
+                "rank": rank,
+            }
+            if rank == 0:
+                with open(log_path, "a", encoding="utf-8") as fh:
+                    fh.write(json.dumps(record) + "\n")
+            logger.info("step %d: %s", step, last)
+            window, window_views, window_start = {}, 0, now
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps or over:
+            _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world)
+        if over:
+            stopped_by_budget = True
+            logger.info("time budget of %s min reached at step %d", cfg.time_budget_min, step)
+            break
+    if step == 0:
+        _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world)
+    if world > 1:
+        dist.barrier()
+    return PretrainResult(
+        model=model,
+        step=step,
+        checkpoint=ckpt_path,
+        losses=last,
+        minutes=(time.monotonic() - start_time) / 60.0,
+        stopped_by_budget=stopped_by_budget,
+    )
+
+
+def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, **extra: Any) -> Path:
+    """Write a small inference checkpoint from a training one: the model, the step and the
+    embedding statistics (no optimizer or RNG state); loadable with :meth:`HNR.load` and
+    ``hnr-eval``. ``extra`` entries are added to the checkpoint's extra dict (provenance)."""
+    ckpt = load_checkpoint(checkpoint, expected_model="hnr")
+    model = HNR(HNRConfig.from_dict(dict(ckpt.config)))
+    model.load_state_dict(ckpt.state["model"])
+    info = dict(ckpt.extra) if isinstance(ckpt.extra, dict) else {}
+    info.update(extra)
+    info["exported_from"] = str(checkpoint)
+    return model.save(
+        out, extra=info, step=int(ckpt.state["step"]), stats=ckpt.state.get("stats") or {}
+    )

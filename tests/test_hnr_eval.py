@@ -1,0 +1,106 @@
+"""hnr-eval: JSON keys and distance bins, baselines, K ablation, the PNG plot."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+from PIL import Image
+
+from hnr_taichi.cli.evaluate import BIN_NAMES, EvalConfig, adapt_k, evaluate, main
+from hnr_taichi.model import HNR, HNRConfig
+
+D = 512
+
+
+def _save(path, use_pos_embedding: bool = True) -> None:
+    cfg = HNRConfig.small(n_samples=24, use_pos_embedding=use_pos_embedding)
+    torch.manual_seed(0)
+    model = HNR(cfg)
+    stats = {
+        "mean_view_embedding": torch.randn(D),
+        "mean_region_embedding": torch.randn(D),
+        "n_views": 10,
+    }
+    extra = {"pretrain_config": {"train_seed": 1000, "n_houses": 4}, "clip": "random"}
+    model.save(path, extra=extra, stats=stats, step=0)
+
+
+TINY = dict(
+    clip="random",
+    n_houses=1,
+    n_rooms=2,
+    episodes_per_house=1,
+    observe_steps=2,
+    per_bin=1,
+    n_regions=2,
+    render_resolution=56,
+    threads=1,
+)
+
+
+def test_eval_writes_json_and_png_with_all_bins(tmp_path):
+    ckpt, nopos = tmp_path / "hnr.pt", tmp_path / "nopos.pt"
+    _save(ckpt)
+    _save(nopos, use_pos_embedding=False)
+    out = tmp_path / "eval"
+    args = ["--checkpoint", str(ckpt), "--no-pos-checkpoint", str(nopos), "--out", str(out)]
+    for key, value in TINY.items():
+        args += [f"--{key.replace('_', '-')}", str(value)]
+    result = main(args)
+    saved = json.loads((out / "eval.json").read_text())
+    assert saved["bins"] == list(BIN_NAMES) == ["0-1", "1-2", "2-3", "3-4", "4-5", "5+"]
+    for level in ("view", "region"):
+        for method in ("hnr", "mean_embedding", "nearest_view", "no_pos_embedding"):
+            series = saved[level][method]
+            assert len(series) == 6
+            assert all(v is None or -1.0 <= v <= 1.0 for v in series)
+        assert len(saved[level]["count"]) == 6
+    assert sum(saved["view"]["count"]) == result["n_future_views"] > 0
+    k_view = saved["ablations"]["k_view"]
+    assert set(k_view) == {"1", "2", "4", "6"}
+    assert k_view["6"] is None and k_view["4"] == saved["view"]["hnr"]
+    assert len(k_view["1"]) == 6
+    assert saved["ablations"]["no_pos_embedding"]["view"] == saved["view"]["no_pos_embedding"]
+    with Image.open(out / "eval.png") as img:
+        assert img.size == (1000, 420) and img.mode == "RGB"
+
+
+def test_eval_refuses_training_houses(tmp_path):
+    ckpt = tmp_path / "hnr.pt"
+    _save(ckpt)
+    cfg = EvalConfig(checkpoint=str(ckpt), eval_seed=1002, **TINY)
+    with pytest.raises(ValueError, match="eval_seed"):
+        evaluate(cfg)
+
+
+def test_eval_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="k_checkpoints"):
+        EvalConfig(k_checkpoints=("six",))
+    with pytest.raises(ValueError, match="per_bin"):
+        EvalConfig(per_bin=0)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_adapt_k_equals_missing_neighbours(k):
+    torch.manual_seed(1)
+    model = HNR(HNRConfig.small(n_samples=24)).eval()
+    with torch.no_grad():
+        model.neighbor_encoder.missing.normal_()
+    small = adapt_k(model, k)
+    assert small.cfg.k_neighbors == k
+    n, big = 5, model.cfg.k_neighbors
+    feats = torch.randn(n, big, D)
+    rel = torch.randn(n, big, 6)
+    valid = torch.ones(n, big, dtype=torch.bool)
+    valid[:, k:] = False
+    with torch.no_grad():
+        full = model.feature_mlp(model.neighbor_encoder(feats, rel, valid))
+        part = small.feature_mlp(small.neighbor_encoder(feats[:, :k], rel[:, :k], valid[:, :k]))
+    torch.testing.assert_close(part[0], full[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(part[1], full[1], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="k"):
+        adapt_k(model, big + 1)
+    assert dataclasses.replace(small.cfg, k_neighbors=big) == model.cfg
