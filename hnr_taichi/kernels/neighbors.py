@@ -439,15 +439,12 @@ def _build_kernels(dtype: torch.dtype):
         order: ti.types.ndarray(dtype=ti.i64, ndim=1),
         sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
         sorted_slots: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        cell_count: ti.types.ndarray(dtype=ti.i32, ndim=1),
     ):
         for j in range(order.shape[0]):
             i = ti.cast(order[j], ti.i32)
             for a in ti.static(range(3)):
                 sorted_points[j, a] = points[i, a]
-            slot = ti.cast(keys[i] >> 9, ti.i32)
-            sorted_slots[j] = slot
-            ti.atomic_add(cell_count[slot], 1)
+            sorted_slots[j] = ti.cast(keys[i] >> 9, ti.i32)
 
     @ti.kernel
     def _chunk_tables(
@@ -460,13 +457,9 @@ def _build_kernels(dtype: torch.dtype):
         mask: ti.i64,
         chunk_size: ti.i32,
         chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
         neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
     ):
-        # min / max / or are order-independent, so the atomics give deterministic tables
+        # "or" is order-independent, so the (rare: once per cell) atomics are deterministic
         n = sorted_slots.shape[0]
         for j in range(n):
             slot = sorted_slots[j]
@@ -474,12 +467,6 @@ def _build_kernels(dtype: torch.dtype):
             ch = chunk_first[slot] + pos // chunk_size
             if pos % chunk_size == 0:
                 chunk_offsets[ch] = j
-            for a in ti.static(range(3)):
-                v = sorted_points[j, a]
-                ti.atomic_min(cell_lo[slot, a], v)
-                ti.atomic_max(cell_hi[slot, a], v)
-                ti.atomic_min(chunk_lo[ch, a], v)
-                ti.atomic_max(chunk_hi[ch, a], v)
             c = _cell_of(sorted_points, j, cell_size)
             first = pos == 0
             if not first:
@@ -494,7 +481,38 @@ def _build_kernels(dtype: torch.dtype):
                     ti.atomic_or(neighbor_mask[q], 1 << s)
         chunk_offsets[chunk_offsets.shape[0] - 1] = n
 
-    return _mark_cells, _cell_keys, _scatter_sorted, _chunk_tables
+    @ti.kernel
+    def _box_tables(
+        sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
+    ):
+        # bounding boxes by plain reductions (one thread per chunk, then per slot): no atomics
+        inf = ti.cast(ti.math.inf, dt)
+        for c in range(chunk_lo.shape[0]):
+            for a in ti.static(range(3)):
+                lo = inf
+                hi = -inf
+                for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
+                    lo = ti.min(lo, sorted_points[j, a])
+                    hi = ti.max(hi, sorted_points[j, a])
+                chunk_lo[c, a] = lo
+                chunk_hi[c, a] = hi
+        for s in range(cell_lo.shape[0]):
+            for a in ti.static(range(3)):
+                lo = inf
+                hi = -inf
+                for c in range(chunk_first[s], chunk_first[s + 1]):
+                    lo = ti.min(lo, chunk_lo[c, a])
+                    hi = ti.max(hi, chunk_hi[c, a])
+                cell_lo[s, a] = lo
+                cell_hi[s, a] = hi
+
+    return _mark_cells, _cell_keys, _scatter_sorted, _chunk_tables, _box_tables
 
 
 def table_size_for(occupied: int) -> int:
@@ -505,7 +523,7 @@ def table_size_for(occupied: int) -> int:
 
 def build_tables(points: torch.Tensor, cell_size: float, chunk_size: int, stencil27: torch.Tensor):
     """Build the grid tables for ``points [n, 3]`` (n >= 1). Returns a dict of tensors."""
-    mark, keys_k, scatter, chunks = _build_kernels(points.dtype)
+    mark, keys_k, scatter, chunks, boxes = _build_kernels(points.dtype)
     n = points.shape[0]
     dev = points.device
     wide = 1 << max(4, (2 * n - 1).bit_length())  # first hashing, to count occupied cells
@@ -517,17 +535,16 @@ def build_tables(points: torch.Tensor, cell_size: float, chunk_size: int, stenci
     order = torch.argsort(keys, stable=True)
     sorted_points = torch.empty_like(points)
     sorted_slots = torch.empty(n, dtype=torch.int32, device=dev)
-    cell_count = torch.zeros(table_size, dtype=torch.int32, device=dev)
-    scatter(points, keys, order, sorted_points, sorted_slots, cell_count)
+    scatter(points, keys, order, sorted_points, sorted_slots)
+    cell_count = torch.bincount(sorted_slots, minlength=table_size).to(torch.int32)
     cell_start = (torch.cumsum(cell_count, 0, dtype=torch.int32) - cell_count).contiguous()
     chunk_first = torch.zeros(table_size + 1, dtype=torch.int32, device=dev)
     chunk_first[1:] = torch.cumsum((cell_count + chunk_size - 1) // chunk_size, 0)
     n_chunks = int(chunk_first[-1])
-    inf = float("inf")
-    cell_lo = torch.full((table_size, 3), inf, dtype=points.dtype, device=dev)
-    cell_hi = torch.full((table_size, 3), -inf, dtype=points.dtype, device=dev)
-    chunk_lo = torch.full((n_chunks, 3), inf, dtype=points.dtype, device=dev)
-    chunk_hi = torch.full((n_chunks, 3), -inf, dtype=points.dtype, device=dev)
+    cell_lo = torch.empty((table_size, 3), dtype=points.dtype, device=dev)
+    cell_hi = torch.empty((table_size, 3), dtype=points.dtype, device=dev)
+    chunk_lo = torch.empty((n_chunks, 3), dtype=points.dtype, device=dev)
+    chunk_hi = torch.empty((n_chunks, 3), dtype=points.dtype, device=dev)
     chunk_offsets = torch.empty(n_chunks + 1, dtype=torch.int32, device=dev)
     neighbor_mask = torch.zeros(table_size, dtype=torch.int32, device=dev)
     chunks(
@@ -540,12 +557,9 @@ def build_tables(points: torch.Tensor, cell_size: float, chunk_size: int, stenci
         table_size - 1,
         chunk_size,
         chunk_offsets,
-        cell_lo,
-        cell_hi,
-        chunk_lo,
-        chunk_hi,
         neighbor_mask,
     )
+    boxes(sorted_points, chunk_first, chunk_offsets, cell_lo, cell_hi, chunk_lo, chunk_hi)
     return {
         "sorted_points": sorted_points,
         "order": order.to(torch.int32),
