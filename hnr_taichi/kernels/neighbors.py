@@ -33,14 +33,9 @@ def _hash(ix: ti.i64, iy: ti.i64, iz: ti.i64, mask: ti.i64) -> ti.i64:
 
 
 @functools.cache
-def _knn_kernel(dtype: torch.dtype, k: int):
-    """Kernel factory: exact k nearest within radius, sorted by (distance, index)."""
-    ensure_init()
+def _gap_funcs(dtype: torch.dtype):
+    """The two lower-bound ti.funcs shared by the query kernels, typed by ``dtype``."""
     dt = _TI_DTYPES[dtype]
-
-    @ti.func
-    def _better(d: dt, i: ti.i32, d2: dt, i2: ti.i32) -> ti.i32:
-        return (d < d2) or (d == d2 and i < i2)
 
     @ti.func
     def _box_gap2(
@@ -78,6 +73,21 @@ def _knn_kernel(dtype: torch.dtype, k: int):
         gy = ti.max(gy - tol, 0.0)
         gz = ti.max(gz - tol, 0.0)
         return gx * gx + gy * gy + gz * gz
+
+    return _box_gap2, _cell_gap2
+
+
+@functools.cache
+def _knn_kernel(dtype: torch.dtype, k: int):
+    """Kernel factory: exact k nearest within radius, sorted by (distance, index)."""
+    ensure_init()
+    dt = _TI_DTYPES[dtype]
+
+    @ti.func
+    def _better(d: dt, i: ti.i32, d2: dt, i2: ti.i32) -> ti.i32:
+        return (d < d2) or (d == d2 and i < i2)
+
+    _box_gap2, _cell_gap2 = _gap_funcs(dtype)
 
     @ti.kernel
     def _radius_knn_fwd(
@@ -215,40 +225,7 @@ def _occupied_kernel(dtype: torch.dtype):
     ensure_init()
     dt = _TI_DTYPES[dtype]
 
-    @ti.func
-    def _box_gap2(
-        lo_x: dt, lo_y: dt, lo_z: dt, hi_x: dt, hi_y: dt, hi_z: dt, px: dt, py: dt, pz: dt
-    ) -> dt:
-        gx = ti.max(lo_x - px, px - hi_x, 0.0)
-        gy = ti.max(lo_y - py, py - hi_y, 0.0)
-        gz = ti.max(lo_z - pz, pz - hi_z, 0.0)
-        return gx * gx + gy * gy + gz * gz
-
-    @ti.func
-    def _cell_gap2(
-        sx: ti.i32, sy: ti.i32, sz: ti.i32, ox: dt, oy: dt, oz: dt, cell: dt, tol: dt
-    ) -> dt:
-        # squared distance from a query at offset (ox, oy, oz) in its cell to the cell at
-        # stencil offset (sx, sy, sz), shrunk by tol (a conservative lower bound)
-        gx = ti.cast(0.0, dt)
-        gy = ti.cast(0.0, dt)
-        gz = ti.cast(0.0, dt)
-        if sx > 0:
-            gx = ti.cast(sx, dt) * cell - ox
-        elif sx < 0:
-            gx = ox - ti.cast(sx + 1, dt) * cell
-        if sy > 0:
-            gy = ti.cast(sy, dt) * cell - oy
-        elif sy < 0:
-            gy = oy - ti.cast(sy + 1, dt) * cell
-        if sz > 0:
-            gz = ti.cast(sz, dt) * cell - oz
-        elif sz < 0:
-            gz = oz - ti.cast(sz + 1, dt) * cell
-        gx = ti.max(gx - tol, 0.0)
-        gy = ti.max(gy - tol, 0.0)
-        gz = ti.max(gz - tol, 0.0)
-        return gx * gx + gy * gy + gz * gz
+    _box_gap2, _cell_gap2 = _gap_funcs(dtype)
 
     @ti.kernel
     def _sample_rays_fwd(
