@@ -78,7 +78,7 @@ class PretrainConfig:
     k_neighbors: int = 4  # K nearest features per ray sample
     n_samples: int | None = None  # uniform samples per ray (None: the preset's)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast for the MLPs and transformers)
-    train_seed: int = 1000  # first training house seed (houses train_seed .. + n_houses - 1)
+    train_seed: int = 2000  # first training house seed (houses train_seed .. + n_houses - 1)
     n_houses: int = 8  # training houses (split across ranks)
     n_rooms: int = 4  # rooms per generated house
     nodes_per_house: int = 32  # viewpoints per house (their panoramas are cached)

@@ -173,3 +173,20 @@ def test_two_process_ddp_stays_in_sync(tmp_path):
     assert seeds == [[cfg.train_seed], [cfg.train_seed + 1]]  # each rank its own houses
     rngs = [s["sampler"]["rng"]["state"]["state"] for s in state["rank_states"]]
     assert rngs[0] != rngs[1]  # and its own episodes
+
+
+def test_default_house_seeds_are_disjoint_from_every_held_out_set():
+    """Houses share the generator's random stream for a seed whatever their room count, so
+    HNR must not pretrain on the seeds of the navigation val_unseen houses or of hnr-eval."""
+    import json
+    from pathlib import Path
+
+    from hnr_taichi.cli.evaluate import EvalConfig
+    from hnr_taichi.pretrain import PretrainConfig
+
+    train = set(PretrainConfig().house_seeds())
+    manifest = Path(__file__).parents[1] / "assets" / "episodes" / "val_unseen_manifest.json"
+    val_unseen = set(json.loads(manifest.read_text())["house_seeds"])
+    ev = EvalConfig()
+    held = set(range(ev.eval_seed, ev.eval_seed + ev.n_houses))
+    assert train and not train & val_unseen and not train & held

@@ -91,3 +91,21 @@ def test_cli_map_and_cloud(tmp_path, capsys):
     assert (np.abs(img - img[0, 0]).sum(-1) > 30).any()
     assert main(["cloud", str(tmp_path / "missing.npz")]) == 1
     assert "cloud" in capsys.readouterr().err
+
+
+def test_paths_with_repeated_points_and_empty_geometries_render(tmp_path):
+    from hnr_taichi.world.visualize import path_to_open3d
+
+    # a turn in place repeats the position: zero-length segments are dropped, not drawn
+    path = np.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.1], [1.0, 0.0, 0.1], [1.0, 0.0, 0.1]])
+    ls = path_to_open3d(path)
+    assert len(ls.lines) == 1
+    assert len(path_to_open3d(path[:2]).lines) == 0  # a path that never moved
+    out = render_scene_png(
+        [_cloud().to_open3d("pca"), path_to_open3d(path[:2]), ls], tmp_path / "p.png", 64, 48
+    )
+    assert Image.open(out).size == (64, 48)
+    with pytest.raises(ValueError, match="non-empty"):
+        render_scene_png([path_to_open3d(path[:1])], tmp_path / "e.png", 64, 48)
+    with pytest.raises(ValueError, match="finite"):
+        path_to_open3d([[0.0, np.nan, 0.0], [1.0, 0.0, 0.0]])

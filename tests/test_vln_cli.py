@@ -130,3 +130,47 @@ def test_train_cli_help_lists_config_fields(capsys):
 def test_episode_with_empty_instruction_is_rejected():
     with pytest.raises(ValueError, match="instruction"):
         Episode("x", 0, "h", (0.0, 0.0, 0.0), 0.0, (Goal((1.0, 0.0, 0.0)),), "")
+
+
+def _with_empty_instruction(src: Path, dst: Path) -> None:
+    """A copy of ``src`` with one more episode whose instruction is empty (written raw: the
+    `Episode` record refuses it)."""
+    import gzip
+
+    data = json.loads(gzip.decompress(src.read_bytes()))
+    bad = json.loads(json.dumps(data["episodes"][0]))
+    bad["episode_id"] = "empty-instruction"
+    bad["instruction"]["instruction_text"] = "   "
+    data["episodes"].append(bad)
+    dst.write_bytes(gzip.compress(json.dumps(data).encode()))
+
+
+def test_evaluate_reports_empty_instruction_and_merges_runs(setup, tmp_path, capsys):
+    eps = tmp_path / "eps_empty.json.gz"
+    _with_empty_instruction(setup["root"] / "eps.json.gz", eps)
+    common = _common(setup)
+    common[common.index("--episodes") + 1] = str(eps)
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        argv = [*common, "--variants", "single_view", "--out", str(out), "--quiet"]
+        assert evaluate.main([*argv, "--n-bootstrap", "50", "--limit", "10"]) == 0
+        outs.append(out)
+    text = capsys.readouterr().out
+    assert "empty-instruction" in text and "instruction_text" in text
+    row = json.loads((outs[0] / "results.json").read_text())["configurations"][0]
+    assert "empty-instruction" in {f["episode_id"] for f in row["summary"]["excluded"]}
+    assert row["summary"]["n_valid"] == 2  # the broken start fails too, the rest ran
+
+    merged = tmp_path / "merged"
+    argv = ["--merge", *map(str, outs), "--out", str(merged), "--n-bootstrap", "50"]
+    assert evaluate.main(argv) == 0
+    report = json.loads((merged / "results.json").read_text())
+    assert len(report["configurations"]) == 2
+    (diff,) = report["paired_differences"]
+    assert diff["n"] == 2
+    for m in ("sr", "spl", "ne"):  # the same deterministic run twice: no difference
+        assert diff["mean"][m] == pytest.approx(0.0, abs=1e-12)
+    assert "Paired differences" in (merged / "results.md").read_text()
+    assert evaluate.main(["--merge", str(tmp_path / "nothing"), "--out", str(merged)]) == 2
+    assert "results.json" in capsys.readouterr().err

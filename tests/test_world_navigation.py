@@ -160,3 +160,24 @@ def test_huge_mesh_refused():
     plane = trimesh.Trimesh([[0, 0, 0], [500, 0, 0], [500, 500, 0]], [[0, 1, 2]])
     with pytest.raises(ValueError, match="cell_size"):
         OccupancyGrid.from_mesh(mesh_data_from_trimesh(plane))
+
+
+def _polyline_length(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1).sum())
+
+
+def test_path_tree_gives_paths_as_short_as_per_start_dijkstra(grid):
+    goal = np.array([4.0, 0.5, 0.0])
+    tree = grid.path_tree(goal)
+    rng = np.random.default_rng(0)
+    for start in grid.sample_navigable(rng, 20):
+        direct = grid.shortest_path(start, goal)
+        reused = grid.shortest_path(start, goal, tree)
+        np.testing.assert_allclose(reused[0, :2], start[:2])
+        np.testing.assert_allclose(reused[-1, :2], goal[:2])
+        for p, q in zip(reused[:-1], reused[1:], strict=True):
+            assert grid.segment_navigable(p, q)
+        # ties may pick other cells; the string-pulled lengths agree to a cell or so
+        assert _polyline_length(reused) == pytest.approx(_polyline_length(direct), abs=0.1)
+    with pytest.raises(ValueError, match="tree"):
+        grid.shortest_path([2.0, 0.5, 0.0], [5.0, 2.5, 0.0], tree)

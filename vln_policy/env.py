@@ -107,12 +107,16 @@ def controller_action(
     target: np.ndarray,
     turn_angle: float = math.radians(15.0),
     tolerance: float = 0.2,
+    cache: dict[str, Any] | None = None,
 ) -> Action | None:
     """One low-level action toward ``target`` along the world's shortest path.
 
     Turns (by ``turn_angle`` radians) toward the next vertex of ``world.shortest_path``
     until the heading is within half a turn of it, then moves FORWARD. Returns None when the
     agent is already within ``tolerance`` metres (2-D) of the target.
+
+    ``cache``: a dict kept across the actions toward one target; it holds the target's
+    shortest-path tree (one Dijkstra per target instead of one per action).
 
     Raises:
         ValueError: the target is not reachable from ``position``.
@@ -121,7 +125,12 @@ def controller_action(
     t = np.asarray(target, float)
     if float(np.linalg.norm(t[:2] - p[:2])) <= tolerance:
         return None
-    path = world.shortest_path(p, t)
+    tree = None
+    if cache is not None:
+        tree = cache.get("tree")
+        if tree is None:
+            tree = cache["tree"] = world.occupancy.path_tree(t)
+    path = world.shortest_path(p, t, tree)
     wp = t
     for q in path[1:]:
         if float(np.linalg.norm(q[:2] - p[:2])) > 1e-3:
@@ -152,12 +161,13 @@ def _drive(
     taken: list[Action] = []
     recovery: list[Action] = []
     failures = 0
+    cache: dict[str, Any] = {}
     while len(taken) < max_actions:
         p, h = pose()
         if recovery:
             a = recovery.pop(0)
         else:
-            a = controller_action(world, p, h, target, turn_angle, tolerance)
+            a = controller_action(world, p, h, target, turn_angle, tolerance, cache)
         if a is None:
             return taken
         taken.append(a)

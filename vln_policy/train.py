@@ -67,6 +67,7 @@ __all__ = [
     "train_policy",
     "train_waypoints",
     "build_models",
+    "load_hnr",
     "write_run_info",
     "load_policy_checkpoint",
 ]
@@ -197,11 +198,19 @@ def build_models(
     encoder = ClipEncoder(load_clip(clip, device=device))
     wp = load_waypoint_predictor(waypoints) if waypoints else None
     model = None
-    if hnr:
-        from hnr_taichi.model import HNR
-
-        model = HNR.load(hnr).eval()
+    model = load_hnr(hnr, device) if hnr else None
     return NavigationModels(encoder, policy, wp, model)  # type: ignore[arg-type]
+
+
+def load_hnr(path: str | Path, device: str = "cpu") -> Any:
+    """An HNR checkpoint for navigation: eval mode, bf16 autocast where the device has
+    bfloat16 matrix instructions (outputs within cosine 0.9999 of fp32, see hnr-bench
+    --model), fp32 otherwise."""
+    from hnr_taichi.clip import bf16_supported
+    from hnr_taichi.model import HNR
+
+    model = HNR.load(path, map_location=device).eval()
+    return model.set_precision("bf16" if bf16_supported(device) else "fp32")
 
 
 def load_policy_checkpoint(path: str | Path) -> tuple[PolicyModel, dict[str, Any]]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import open3d as o3d
@@ -28,7 +28,14 @@ from scipy.sparse.csgraph import dijkstra
 
 from hnr_taichi.world.mesh import MeshData
 
-__all__ = ["AGENT_HEIGHT", "AGENT_RADIUS", "CELL_SIZE", "OccupancyGrid", "estimate_floor_height"]
+__all__ = [
+    "AGENT_HEIGHT",
+    "AGENT_RADIUS",
+    "CELL_SIZE",
+    "OccupancyGrid",
+    "PathTree",
+    "estimate_floor_height",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -58,6 +65,15 @@ def estimate_floor_height(mesh: MeshData, bin_size: float = 0.05) -> float:
     best = int(np.nonzero(hist >= 0.5 * hist.max())[0][0])
     sel = bins == best
     return float(np.average(z[sel], weights=a[sel]))
+
+
+class PathTree(NamedTuple):
+    """`OccupancyGrid.path_tree`: ``goal [2|3]``, its graph ``node`` and the Dijkstra
+    ``predecessors`` (toward the goal) of every navigable cell."""
+
+    goal: np.ndarray
+    node: int
+    predecessors: np.ndarray
 
 
 @dataclass
@@ -338,21 +354,47 @@ class OccupancyGrid:
         out[cells[:, 0], cells[:, 1]] = d[self._index[cells[:, 0], cells[:, 1]]]
         return out
 
-    def shortest_path(self, start: Any, goal: Any) -> np.ndarray:
+    def path_tree(self, goal: Any) -> PathTree:
+        """The shortest-path tree toward ``goal`` (one Dijkstra over the grid).
+
+        ``shortest_path(start, goal, tree=tree)`` then only walks the predecessors, for any
+        start: what a controller that replans toward one target after every action needs.
+        The move graph is symmetric, so the tree rooted at the goal gives shortest paths to it.
+        """
+        b = self._node(goal, "goal")
+        _, pred = dijkstra(self._graph, indices=b, return_predecessors=True)
+        return PathTree(np.asarray(goal, np.float64).reshape(-1).copy(), b, pred)
+
+    def shortest_path(self, start: Any, goal: Any, tree: PathTree | None = None) -> np.ndarray:
         """Shortest navigable polyline ``[n_points, 3]`` (floor height) from start to goal.
 
         The first and last points are ``start`` and ``goal`` themselves (when they are
         navigable; snapped otherwise). Raises ValueError when the goal is unreachable.
+        ``tree``: a :meth:`path_tree` of this ``goal`` (reused across starts).
         """
         a = self._node(start, "start")
-        b = self._node(goal, "goal")
-        _, pred = dijkstra(self._graph, indices=a, return_predecessors=True)
-        if a != b and pred[b] < 0:
-            raise ValueError(f"goal: expected a point reachable from start, got {list(goal)}")
-        chain = [b]
-        while chain[-1] != a:
-            chain.append(int(pred[chain[-1]]))
-        chain.reverse()
+        if tree is not None:
+            g = np.asarray(goal, np.float64).reshape(-1)
+            if g.shape != tree.goal.shape or not np.allclose(g, tree.goal):
+                raise ValueError(
+                    f"tree: expected the path tree of goal {g.tolist()}, got the tree of "
+                    f"{tree.goal.tolist()}"
+                )
+            b = tree.node
+            if a != b and tree.predecessors[a] < 0:
+                raise ValueError(f"goal: expected a point reachable from start, got {list(goal)}")
+            chain = [a]
+            while chain[-1] != b:
+                chain.append(int(tree.predecessors[chain[-1]]))
+        else:
+            b = self._node(goal, "goal")
+            _, pred = dijkstra(self._graph, indices=a, return_predecessors=True)
+            if a != b and pred[b] < 0:
+                raise ValueError(f"goal: expected a point reachable from start, got {list(goal)}")
+            chain = [b]
+            while chain[-1] != a:
+                chain.append(int(pred[chain[-1]]))
+            chain.reverse()
         cells = np.argwhere(self._index >= 0)
         xy = self.cell_centre(cells[np.asarray(chain)])
         sp = np.asarray(start, np.float64)[:2]

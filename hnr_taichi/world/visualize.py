@@ -18,6 +18,7 @@ import numpy as np
 import open3d as o3d
 from PIL import Image, ImageDraw
 
+from hnr_taichi.files import atomic_open
 from hnr_taichi.world.mesh import MeshData
 
 __all__ = [
@@ -90,8 +91,20 @@ def mesh_to_open3d(mesh: MeshData, drop_ceilings: bool = True) -> o3d.geometry.T
 
 
 def path_to_open3d(path: Any, colour: Any = (0.9, 0.1, 0.1)) -> o3d.geometry.LineSet:
-    """A polyline ``[n_points, 3]`` as an open3d LineSet."""
+    """A polyline ``[n_points, 3]`` as an open3d LineSet.
+
+    Repeated consecutive points (zero-length segments, e.g. a turn in place) are dropped:
+    open3d's offscreen line shader crashes the process on them. Fewer than two distinct
+    points give an empty LineSet, which `render_offscreen` skips.
+    """
     p = np.asarray(path, np.float64).reshape(-1, 3)
+    if not np.isfinite(p).all():
+        raise ValueError("path: expected finite points, got NaN or inf")
+    if len(p) > 1:
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(p, axis=0), axis=1) > 1e-9])
+        p = p[keep]
+    if len(p) < 2:
+        return o3d.geometry.LineSet()
     ls = o3d.geometry.LineSet(
         o3d.utility.Vector3dVector(p),
         o3d.utility.Vector2iVector(np.stack([np.arange(len(p) - 1), np.arange(1, len(p))], 1)),
@@ -150,6 +163,9 @@ def render_scene_png(
     """
     if not geometries:
         raise ValueError("geometries: expected at least one geometry, got none")
+    geometries = [g for g in geometries if not _is_empty(g)]
+    if not geometries:
+        raise ValueError("geometries: expected at least one non-empty geometry, all are empty")
     for name, v in (("width", width), ("height", height)):
         if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
             raise ValueError(f"{name}: expected a positive int of pixels, got {v!r}")
@@ -186,10 +202,21 @@ def render_scene_png(
     finally:
         del r
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(img).save(out)
+    with atomic_open(out, "wb") as f:
+        Image.fromarray(img).save(f, format=Image.registered_extensions().get(out.suffix, "PNG"))
     logger.debug("wrote %s (%dx%d)", out, width, height)
     return out
+
+
+def _is_empty(g: Any) -> bool:
+    """An open3d geometry with nothing to draw."""
+    if isinstance(g, o3d.geometry.LineSet):
+        return len(g.lines) == 0
+    if isinstance(g, o3d.geometry.TriangleMesh):
+        return len(g.triangles) == 0
+    if isinstance(g, o3d.geometry.PointCloud):
+        return len(g.points) == 0
+    return False
 
 
 def show(geometries: list[Any], title: str = "hnr-viz") -> None:

@@ -126,9 +126,10 @@ class World:
         """Shortest navigable path length in metres (inf if unreachable)."""
         return self.occupancy.geodesic_distance(start, goal)
 
-    def shortest_path(self, start: Any, goal: Any) -> np.ndarray:
-        """Shortest navigable polyline ``[n_points, 3]``."""
-        return self.occupancy.shortest_path(start, goal)
+    def shortest_path(self, start: Any, goal: Any, tree: Any = None) -> np.ndarray:
+        """Shortest navigable polyline ``[n_points, 3]`` (``tree``: a reusable
+        ``occupancy.path_tree(goal)``)."""
+        return self.occupancy.shortest_path(start, goal, tree)
 
     def sample_navigable_point(self, rng: np.random.Generator, n: int = 1) -> np.ndarray:
         """``[n, 3]`` random navigable floor points."""

@@ -192,10 +192,11 @@ def load_setup(
     hnr_model = None
     if variant == "hnr_lookahead":
         from hnr_taichi.model import HNR, HNRConfig
+        from vln_policy.train import load_hnr
 
         if hnr is not None and Path(hnr).is_file():
-            hnr_model = HNR.load(hnr).eval()
-            notes.append(f"hnr: {hnr}")
+            hnr_model = load_hnr(hnr)
+            notes.append(f"hnr: {hnr} ({hnr_model.precision})")
         else:
             torch.manual_seed(seed)
             hnr_model = HNR(HNRConfig.small()).eval()

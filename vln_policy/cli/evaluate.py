@@ -8,10 +8,18 @@ markdown table ``results.md``. An episode that cannot be run (a missing id, a st
 navigable, an unreachable goal, an error inside the episode) is reported as failed and
 excluded; the others go on.
 
+Configurations can run in separate processes (one per core) and be merged afterwards:
+``--merge DIR ...`` reads each ``DIR/results.json``, writes one table and adds paired
+differences (the same episodes, resampled together) of every configuration against the
+first one.
+
 Examples::
 
     vln-eval --limit 20
     vln-eval --variants single_view gt_lookahead --lookahead-ablation --out outputs/eval
+    vln-eval --variants single_view --out outputs/eval_sv &
+    vln-eval --variants hnr_lookahead --out outputs/eval_hnr
+    vln-eval --merge outputs/eval_sv outputs/eval_hnr --out outputs/eval
 """
 
 from __future__ import annotations
@@ -80,6 +88,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="also run the hard-target checkpoints assets/policy/policy_<variant>_hard.pt",
     )
     p.add_argument("--n-bootstrap", type=int, default=1000, help="bootstrap resamples")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="merge the results.json of earlier runs (no episode is run); the first "
+        "configuration is the baseline of the paired differences",
+    )
     add_model_arguments(p)
     p.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -120,6 +137,62 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
             lo, hi = s["ci"][k]
             cells.append(f"{scale * s['mean'][k]:.2f} [{scale * lo:.2f}, {scale * hi:.2f}]")
         cells.append(f"{r['seconds_per_step']:.2f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+PAIRED_METRICS = ("sr", "spl", "osr", "ndtw", "ne")
+
+
+def paired_differences(
+    rows: list[dict[str, Any]], n_bootstrap: int = 1000, seed: int = 0
+) -> list[dict[str, Any]]:
+    """Mean difference of every row against ``rows[0]`` on the episodes both completed, with
+    a 95 % paired bootstrap interval (episodes resampled together) per metric."""
+    import numpy as np
+
+    if len(rows) < 2:
+        return []
+    base = {e["episode_id"]: e for e in rows[0]["episodes"] if "sr" in e}
+    out = []
+    for r in rows[1:]:
+        other = {e["episode_id"]: e for e in r["episodes"] if "sr" in e}
+        common = [k for k in base if k in other]
+        entry: dict[str, Any] = {"name": r["name"], "baseline": rows[0]["name"], "n": len(common)}
+        if common:
+            diff = np.array(
+                [[other[k][m] - base[k][m] for m in PAIRED_METRICS] for k in common], np.float64
+            )
+            ci = vm.bootstrap_ci(diff, n_bootstrap, 0.95, np.random.default_rng(seed))
+            entry["mean"] = {m: float(diff[:, i].mean()) for i, m in enumerate(PAIRED_METRICS)}
+            entry["ci"] = {
+                m: [float(ci[i, 0]), float(ci[i, 1])] for i, m in enumerate(PAIRED_METRICS)
+            }
+        out.append(entry)
+    return out
+
+
+def paired_table(diffs: list[dict[str, Any]]) -> str:
+    """Markdown table of `paired_differences` (SR, SPL, OSR, nDTW in points; NE in m)."""
+    if not diffs:
+        return ""
+    head = (
+        "| configuration - "
+        + diffs[0]["baseline"]
+        + " | n | "
+        + " | ".join("d" + m.upper() if m != "ndtw" else "dnDTW" for m in PAIRED_METRICS)
+        + " |"
+    )
+    lines = [head, "|" + "---|" * (2 + len(PAIRED_METRICS))]
+    for d in diffs:
+        cells = [d["name"], str(d["n"])]
+        for m in PAIRED_METRICS:
+            if "mean" not in d:
+                cells.append("-")
+                continue
+            scale = 1.0 if m == "ne" else 100.0
+            lo, hi = d["ci"][m]
+            cells.append(f"{scale * d['mean'][m]:+.2f} [{scale * lo:+.2f}, {scale * hi:+.2f}]")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -214,6 +287,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    if args.merge is not None:
+        try:
+            return _merge(args)
+        except (ValueError, FileNotFoundError, KeyError) as exc:
+            print(f"vln-eval: error: {exc}", file=sys.stderr)
+            return 2
     if args.limit is not None and args.limit < 1:
         print(f"vln-eval: error: --limit: expected an int >= 1, got {args.limit}", file=sys.stderr)
         return 2
@@ -231,16 +310,23 @@ def _main(args) -> int:
 
     hnr_taichi.init()
     t0 = time.perf_counter()
-    eps = read_episodes(args.episodes)
+    # lenient: a bad episode (empty or too long instruction, bad pose, ...) is reported as
+    # failed in place and the others go on
+    eps = read_episodes(args.episodes, strict=False)
+    rejected = dict(eps.rejected)
     if args.episode_ids is not None:
         episodes: list[Any] = []
         for eid in args.episode_ids:
             if eid in eps:
                 episodes.append(eps.get(eid))
+            elif str(eid) in rejected:
+                episodes.append(vm.EpisodeFailure(str(eid), f"bad episode: {rejected[str(eid)]}"))
             else:
                 episodes.append(vm.EpisodeFailure(str(eid), f"episode id {eid!r} not in file"))
     else:
-        episodes = list(eps)
+        episodes = list(eps) + [
+            vm.EpisodeFailure(str(eid), f"bad episode: {why}") for eid, why in eps.rejected
+        ]
     if args.limit is not None:
         episodes = episodes[: args.limit]
     gt_path = args.ground_truth
@@ -274,18 +360,69 @@ def _main(args) -> int:
         "configurations": rows,
         "seconds": time.perf_counter() - t0,
     }
-    (args.out / "results.json").write_text(json.dumps(report, indent=2))
+    _write_report(args.out, report, args.episodes.name, args.n_bootstrap)
+    return 0
+
+
+def _write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: int) -> None:
+    """``out/results.json`` and ``out/results.md`` (atomic), and the table on stdout."""
+    from hnr_taichi.files import atomic_write_bytes, atomic_write_json
+
+    rows = report["configurations"]
+    report["paired_differences"] = paired_differences(rows, n_bootstrap)
+    atomic_write_json(out / "results.json", report, indent=2)
     table = markdown_table(rows)
+    paired = paired_table(report["paired_differences"])
     md = (
-        f"# vln-eval on {args.episodes.name} ({len(episodes)} episodes)\n\n"
+        f"# vln-eval on {source} ({report['n_episodes']} episodes)\n\n"
         "Means with 95 % bootstrap intervals; OSR, SR, SPL, nDTW, SDTW in %; TL, NE in m; "
         "failed episodes are excluded from the means.\n\n" + table
     )
+    if paired:
+        md += (
+            "\nPaired differences on the episodes both configurations completed (95 % paired "
+            "bootstrap intervals; points, NE in m):\n\n" + paired
+        )
     for r in rows:
         md += f"\n- {r['name']}: " + "; ".join(r["notes"])
-    (args.out / "results.md").write_text(md + "\n")
+    atomic_write_bytes(out / "results.md", (md + "\n").encode())
     print(table)
-    print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'}")
+    if paired:
+        print(paired)
+    print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+
+
+def _merge(args) -> int:
+    """``--merge``: one report from several runs' results.json (same episode file)."""
+    rows: list[dict[str, Any]] = []
+    sources, n_eps, notes, seconds = set(), set(), [], 0.0
+    for d in args.merge:
+        path = Path(d) / "results.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"--merge: expected {path} (a vln-eval output), not found")
+        try:
+            rep = json.loads(path.read_text())
+            rows.extend(rep["configurations"])
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"--merge: {path} is not a vln-eval results.json ({exc})") from exc
+        sources.add(rep.get("episodes_file"))
+        n_eps.add(rep.get("n_episodes"))
+        notes.extend(rep.get("notes", []))
+        seconds += float(rep.get("seconds", 0.0))
+    if len(sources) > 1 or len(n_eps) > 1:
+        raise ValueError(
+            f"--merge: the runs used different episode sets ({sorted(map(str, sources))}, "
+            f"{sorted(map(str, n_eps))} episodes)"
+        )
+    report = {
+        "episodes_file": next(iter(sources)),
+        "n_episodes": next(iter(n_eps)),
+        "merged_from": [str(d) for d in args.merge],
+        "notes": notes,
+        "configurations": rows,
+        "seconds": seconds,
+    }
+    _write_report(args.out, report, Path(str(report["episodes_file"])).name, args.n_bootstrap)
     return 0
 
 
