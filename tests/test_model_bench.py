@@ -2,21 +2,59 @@
 
 import json
 
+import pytest
+
 from hnr_taichi.cli import bench_model
+
+TINY = ["--quick", "--steps", "1", "--candidates", "1", "--dtypes", "fp32"]
 
 
 def test_bench_model_writes_json_rows(tmp_path, capsys):
     out = tmp_path / "rows.json"
-    rc = bench_model.main(
-        ["--quick", "--steps", "1", "--candidates", "1", "--dtypes", "fp32", "--out", str(out)]
-    )
+    rc = bench_model.main([*TINY, "--no-knn-peers", "--out", str(out)])
     assert rc == 0
     rows = json.loads(out.read_text())
     renders = [r for r in rows if r["op"] == "render_view"]
-    assert {r["variant"] for r in renders} == {"exact", "cap8"}
+    assert {r["variant"] for r in renders} == {"exact", "cap8", "ert"}
     for r in renders:
         assert r["config"] == "small" and r["dtype"] == "fp32" and r["sizes"]["views"] == 12
         assert r["ms_per_view"] > 0 and r["n_samples"] > 0 and "mlp" in r["breakdown_ms_per_view"]
         assert "torch" in r["versions"]
+    assert not [r for r in rows if r["op"] == "knn_view"]
     assert rows[0]["op"] == "matmul_2048" and rows[0]["gflops"]["fp32"] > 0
     assert "ms/view" in capsys.readouterr().out
+
+
+def test_bench_model_neighbor_search_ert_and_markdown(tmp_path, capsys):
+    out, md = tmp_path / "rows.json", tmp_path / "bench.md"
+    argv = [*TINY, "--variants", "ert,exact", "--out", str(out), "--markdown", str(md)]
+    assert bench_model.main(argv) == 0
+    rows = json.loads(out.read_text())
+    renders = {r["variant"]: r for r in rows if r["op"] == "render_view"}
+    assert list(renders) == ["exact", "ert"]  # exact runs first: ert is compared with it
+    exact, ert = renders["exact"], renders["ert"]
+    assert 0 < ert["samples_per_ray"] <= ert["kept_samples_per_ray"]
+    assert ert["kept_samples_per_ray"] == pytest.approx(exact["samples_per_ray"])
+    assert ert["cos_to_exact"]["views"]["min"] > 0.999 and ert["ert_threshold"] == 1e-3
+
+    knn = {r["method"].split()[0]: r for r in rows if r["op"] == "knn_view"}
+    assert set(knn) == {"hnr_taichi", "scipy", "sklearn"}
+    for r in knn.values():
+        # the same queries as the exact render: its kept samples, K and R of the config
+        assert r["sizes"]["n_queries"] == exact["n_samples"] > 0 and r["sizes"]["k"] == 4
+        assert r["agree"]["sets"] >= 0.999 and r["agree"]["ties_aside"] >= 0.999
+        assert r["query_ms_per_view"] > 0 and r["build_ms"] > 0
+        render = r["render_ms_per_view"]["fp32"]
+        knn_stage = exact["breakdown_ms_per_view"]["knn"]
+        assert render == pytest.approx(exact["ms_per_view"] - knn_stage + r["query_ms_per_view"])
+        assert r["render_ratio_to_ours"]["fp32"] == pytest.approx(render / exact["ms_per_view"])
+    assert knn["hnr_taichi"]["query_ratio_to_ours"] == 1.0
+
+    text = md.read_text()
+    assert "| config | dtype | variant | ms/view |" in text
+    assert "| small | fp32 | ert |" in text and "| scipy cKDTree |" in text
+    assert "sklearn NearestNeighbors" in text and text.rstrip().splitlines()[-1].startswith(
+        "Roofline"
+    )
+    printed = capsys.readouterr().out
+    assert "neighbour search" in printed and "cos(ert, exact)" in printed

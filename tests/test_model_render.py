@@ -198,3 +198,70 @@ def test_bad_inputs_are_named(model, cloud):
         model.render(cloud.positions, _poses(1))
     with pytest.raises(ValueError, match="precision"):
         model.set_precision("fp16")
+
+
+def _ert_model(density_bias: float) -> HNR:
+    torch.manual_seed(0)
+    model = HNR(small_cfg()).double().eval()
+    with torch.no_grad():  # a denser field, so that rays become opaque within a few samples
+        model.feature_mlp.output.bias[model.cfg.feature_dim] = density_bias
+    return model
+
+
+@pytest.mark.parametrize(("threshold", "per_round"), [(1e-2, 2), (1e-3, 3)])
+def test_early_termination_matches_exact_up_to_dropped_transmittance(cloud, threshold, per_round):
+    model = _ert_model(8.0)
+    poses = _poses(2, dtype=torch.float64)
+    latents = []
+    hook = model.feature_mlp.output.register_forward_hook(
+        lambda _m, _i, out: latents.append(out[:, : model.cfg.feature_dim].abs().max())
+    )
+    with torch.no_grad():
+        exact = model.render(cloud, poses)
+        hook.remove()
+        ert = model.render(cloud, poses, early_termination=threshold, termination_round=per_round)
+    r_max = float(torch.stack(latents).max())
+    assert 0 < ert.n_samples < exact.n_samples  # some rays were dropped early
+    # what was dropped weighs at most T_drop < threshold (values: times the largest |r_n|)
+    diff = (ert.rendered - exact.rendered).abs().max()
+    assert float(diff) <= threshold * r_max + 1e-12
+    assert float((ert.opacity - exact.opacity).abs().max()) <= threshold + 1e-12
+    assert float((ert.depth - exact.depth).abs().max()) <= threshold * model.cfg.far + 1e-12
+    assert (exact.opacity - ert.opacity).min() >= -1e-12  # dropped weights are >= 0
+
+
+def test_early_termination_without_drops_equals_exact(cloud):
+    model = _ert_model(0.5)
+    poses = _poses(2, dtype=torch.float64)
+    with torch.no_grad():
+        exact = model.render(cloud, poses)
+        # a threshold no ray reaches: every kept sample is evaluated, in rounds of 3
+        ert = model.render(cloud, poses, early_termination=1e-200, termination_round=3)
+    assert ert.n_samples == exact.n_samples
+    torch.testing.assert_close(ert.rendered, exact.rendered, atol=1e-12, rtol=1e-10)
+    torch.testing.assert_close(ert.depth, exact.depth, atol=1e-12, rtol=1e-10)
+    torch.testing.assert_close(ert.views, exact.views, atol=1e-10, rtol=1e-8)
+
+
+def test_early_termination_is_inference_only_and_checked(model, cloud):
+    with pytest.raises(ValueError, match="early_termination.*grad"):
+        model.render(cloud, _poses(1), early_termination=1e-3)
+    with torch.no_grad():
+        for bad in (0.0, 1.0, -1e-3):
+            with pytest.raises(ValueError, match="early_termination"):
+                model.render(cloud, _poses(1), early_termination=bad)
+        with pytest.raises(TypeError, match="early_termination"):
+            model.render(cloud, _poses(1), early_termination="1e-3")
+        with pytest.raises(ValueError, match="termination_round"):
+            model.render(cloud, _poses(1), early_termination=1e-3, termination_round=0)
+
+
+def test_sample_gives_the_queries_of_render(model, cloud):
+    poses = _poses(2)
+    samples = model.sample(cloud, poses)
+    capped = model.sample(cloud, poses, max_samples_per_ray=3)
+    with torch.no_grad():
+        out = model.render(cloud, poses)
+    assert samples.n_rays == poses.shape[0] * 49 and samples.t.shape[0] == out.n_samples > 0
+    assert samples.positions.shape == (out.n_samples, 3)
+    assert 0 < capped.t.shape[0] < out.n_samples

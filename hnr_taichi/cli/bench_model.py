@@ -5,9 +5,19 @@ One row per (config, precision, sampling variant): the whole region-level render
 search, positional embedding + MLP_feature, compositing, view encoder) on a house-like feature
 cloud of ``steps x 588`` features, divided by the number of views; the per-stage breakdown;
 the MLP's achieved throughput against a torch matrix-product roofline measured in the same
-run; and, for bf16, the cosine similarity of its outputs to fp32. JSON rows are written
-atomically and a table is printed. Timings on a shared machine are noisy: compare ratios
-within one run.
+run; for bf16, the cosine similarity of its outputs to fp32; for the variants other than
+``exact``, the cosine similarity of their views to ``exact``. Variants: ``exact`` (every kept
+sample through the MLP), ``cap8`` (the authors' cap of 8 samples per ray), ``ert`` (early ray
+termination: rounds of samples per ray, rays dropped below a transmittance threshold) and
+``dense`` (no sparse culling).
+
+Then, per config, the neighbour search of the ``exact`` render on the same queries (the kept
+samples that ``render`` queries, from :meth:`HNR.sample`): the project's ``radius_knn`` on the
+prepared grid (grid build apart), scipy's cKDTree and scikit-learn's NearestNeighbors, each
+with its ms per view, its agreement with ``radius_knn`` and the render's ms per view had it
+replaced the project's search. JSON rows are written atomically, a table is printed, and
+``--markdown`` writes the tables as markdown. Timings on a shared machine are noisy: compare
+ratios within one run.
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ import math
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -25,22 +36,29 @@ import torch
 
 from ..files import atomic_write_json
 
-VARIANTS = ("exact", "cap8", "dense")
+VARIANTS = ("exact", "cap8", "ert", "dense")
 
 
 def _versions() -> dict[str, str]:
     import hnr_taichi
 
+    from .bench import _cpu_name
+
     out = {
         "hnr_taichi": hnr_taichi.__version__,
         "torch": torch.__version__,
         "python": platform.python_version(),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": _cpu_name(),
     }
     try:
         from importlib import metadata
 
         out["taichi"] = metadata.version("taichi")
+        for dist, key in (("scipy", "scipy"), ("scikit-learn", "sklearn")):
+            try:
+                out[key] = metadata.version(dist)
+            except metadata.PackageNotFoundError:
+                out[key] = "missing"
     except Exception:  # pragma: no cover - reporting only
         pass
     if torch.cuda.is_available():
@@ -142,6 +160,17 @@ def mlp_flops(cfg, n_samples: int, n_points: int) -> float:
     return 2.0 * (per_sample * n_samples + n_points * d * k * w)
 
 
+def render_kwargs(variant: str, ert_threshold: float, ert_round: int) -> dict[str, Any]:
+    """The :meth:`HNR.render` keywords of a sampling variant (``dense`` is a config change)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+    if variant == "cap8":
+        return {"max_samples_per_ray": 8}
+    if variant == "ert":
+        return {"early_termination": ert_threshold, "termination_round": ert_round}
+    return {}
+
+
 def bench_one(
     model,
     prepared,
@@ -149,6 +178,9 @@ def bench_one(
     variant: str,
     repeats: int,
     device: torch.device,
+    *,
+    ert_threshold: float = 1e-3,
+    ert_round: int = 16,
 ):
     """Time ``repeats`` renders of all ``poses`` (after one warm-up).
 
@@ -157,18 +189,156 @@ def bench_one(
     """
     from hnr_taichi.model import StageTimer
 
-    cap = 8 if variant == "cap8" else None
+    kwargs = render_kwargs(variant, ert_threshold, ert_round)
     with torch.no_grad():
-        out = model.render(prepared, poses, max_samples_per_ray=cap)  # warm-up
+        out = model.render(prepared, poses, **kwargs)  # warm-up
         times = []
         timer = StageTimer(cuda=device.type == "cuda")
         for _ in range(repeats):
             _sync(device)
             t0 = time.perf_counter()
-            out = model.render(prepared, poses, max_samples_per_ray=cap, timer=timer)
+            out = model.render(prepared, poses, timer=timer, **kwargs)
             _sync(device)
             times.append(time.perf_counter() - t0)
     return out, _stats(times), {k: v / repeats for k, v in timer.seconds.items()}
+
+
+def bench_neighbor_search(
+    model,
+    prepared,
+    poses: torch.Tensor,
+    renders: dict[str, dict[str, Any]],
+    repeats: int,
+    threads: int,
+    device: torch.device,
+) -> list[dict[str, Any]]:
+    """The neighbour-search stage of the ``exact`` render, done by the project and its peers.
+
+    The queries are the kept samples of ``model.render(prepared, poses)`` (from
+    :meth:`HNR.sample`), K = ``cfg.k_neighbors`` within R = ``cfg.knn_radius``. Methods: the
+    project's ``radius_knn`` on the prepared grid (and ``build_hash_grid`` on its own), scipy's
+    ``cKDTree`` (``query(k=K, distance_upper_bound=R, workers=threads)``) and scikit-learn's
+    ``NearestNeighbors(algorithm="kd_tree", n_jobs=threads)`` (``kneighbors``, entries beyond R
+    dropped). Peers get float64 numpy copies made outside the timing.
+
+    ``renders`` maps a dtype to its ``exact`` render row (``ms_per_view`` and the stage
+    breakdown); each method's row gives the render's ms per view with that method in place of
+    the project's search stage: ``render - knn stage + query`` (index built once per cloud,
+    as the grid is in ``model.prepare``), and the same with the index build spread over the
+    batch's views (``..._with_build``, against the render plus the grid build).
+
+    Returns:
+        JSON rows (``op = "knn_view"``), the project's first.
+    """
+    from hnr_taichi.ops import build_hash_grid, radius_knn
+
+    from .bench import _time, agree_as_sets, ckdtree_query, sklearn_neighbors, sklearn_query
+
+    cfg = model.cfg
+    k, radius = cfg.k_neighbors, cfg.knn_radius
+    with torch.no_grad():
+        samples = model.sample(prepared, poses)
+    queries = samples.positions
+    n_views = poses.shape[0]
+    n_q = int(queries.shape[0])
+
+    def synced(fn):
+        def run():
+            out = fn()
+            _sync(device)
+            return out
+
+        return run
+
+    ours = radius_knn(prepared.grid, queries, k, radius)
+    ours_idx, ours_dist = ours.idx.cpu().numpy(), ours.dist.double().cpu().numpy()
+    methods: list[tuple[str, dict, dict, tuple | None]] = [
+        (
+            "hnr_taichi radius_knn (hash grid)",
+            _time(synced(lambda: build_hash_grid(prepared.positions, cfg.cell_size)), repeats),
+            _time(synced(lambda: radius_knn(prepared.grid, queries, k, radius)), repeats),
+            None,
+        )
+    ]
+    pn = prepared.positions.detach().cpu().double().numpy()
+    qn = queries.detach().cpu().double().numpy()
+    try:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(pn)
+        methods.append(
+            (
+                "scipy cKDTree",
+                _time(lambda: cKDTree(pn), repeats),
+                _time(lambda: ckdtree_query(tree, qn, k, radius, threads), repeats),
+                ckdtree_query(tree, qn, k, radius, threads),
+            )
+        )
+    except ImportError as exc:  # pragma: no cover - reporting only
+        print(f"scipy peer skipped: {exc}", file=sys.stderr)
+    try:
+        nn = sklearn_neighbors(pn, k, threads)
+        methods.append(
+            (
+                "sklearn NearestNeighbors kd_tree",
+                _time(lambda: sklearn_neighbors(pn, k, threads), repeats),
+                _time(lambda: sklearn_query(nn, qn, radius), repeats),
+                sklearn_query(nn, qn, radius),
+            )
+        )
+    except ImportError as exc:  # pragma: no cover - reporting only
+        print(f"sklearn peer skipped: {exc}", file=sys.stderr)
+    ours_query = methods[0][2]["median_ms"]
+    ours_build = methods[0][1]["median_ms"]
+    rows = []
+    for name, build, query, result in methods:
+        q_view = query["median_ms"] / n_views
+        bq_view = (build["median_ms"] + query["median_ms"]) / n_views
+        row: dict[str, Any] = {
+            "op": "knn_view",
+            "method": name,
+            "sizes": {
+                "n_points": prepared.n_points,
+                "n_queries": n_q,
+                "views": n_views,
+                "queries_per_view": n_q / n_views,
+                "k": k,
+                "radius": radius,
+                "cell_size": cfg.cell_size,
+            },
+            "build": build,
+            "query": query,
+            "build_ms": build["median_ms"],
+            "query_ms_per_view": q_view,
+            "build_query_ms_per_view": bq_view,
+            "query_ratio_to_ours": query["median_ms"] / ours_query,
+            "build_query_ratio_to_ours": (build["median_ms"] + query["median_ms"])
+            / (ours_build + ours_query),
+            "agree": {"sets": 1.0, "ties_aside": 1.0}
+            if result is None
+            else agree_as_sets(ours_idx, result[0], ours_dist, result[1]),
+            "threads": threads,
+            "device": str(device),
+        }
+        render, render_b, ratio, ratio_b, stage_ms = {}, {}, {}, {}, {}
+        for dname, r in renders.items():
+            knn_ms = r["breakdown_ms_per_view"].get("knn", 0.0)
+            base = r["ms_per_view"]
+            base_b = base + ours_build / n_views
+            render[dname] = base - knn_ms + q_view
+            render_b[dname] = base - knn_ms + bq_view
+            ratio[dname] = render[dname] / base
+            ratio_b[dname] = render_b[dname] / base_b
+            stage_ms[dname] = knn_ms
+        row.update(
+            render_ms_per_view=render,
+            render_ratio_to_ours=ratio,
+            render_ms_per_view_with_build=render_b,
+            render_ratio_to_ours_with_build=ratio_b,
+            render_knn_stage_ms_per_view=stage_ms,
+        )
+        rows.append(row)
+    return rows
 
 
 def _cos(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
@@ -176,10 +346,144 @@ def _cos(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
     return {"min": float(c.min()), "mean": float(c.mean())}
 
 
+def _fmt(x: float | None, spec: str) -> str:
+    return "" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
+
+
+def _cos_min(row: dict[str, Any], key: str) -> float | None:
+    return row.get(key, {}).get("views", {}).get("min")
+
+
+def print_knn_rows(cname: str, rows: list[dict[str, Any]]) -> None:
+    """The neighbour-search rows of one config as a plain-text table."""
+    if not rows:
+        return
+    sz = rows[0]["sizes"]
+    print(
+        f"neighbour search, {cname}, exact render's queries: {sz['n_queries']} "
+        f"({sz['queries_per_view']:.0f} per view), {sz['n_points']} points, K {sz['k']} "
+        f"within {sz['radius']:g} m"
+    )
+    dtypes = list(rows[0]["render_ms_per_view"])
+    print(
+        f"  {'method':<34} {'build ms':>8} {'query ms/view':>13} {'b+q ms/view':>11} "
+        f"{'x ours':>6} {'agree':>7}  "
+        + " ".join(f"{'render ' + d + ' ms/view (x)':>24}" for d in dtypes)
+    )
+    for r in rows:
+        renders = " ".join(
+            f"{r['render_ms_per_view'][d]:>16.2f} ({r['render_ratio_to_ours'][d]:.2f}x)"
+            for d in dtypes
+        )
+        print(
+            f"  {r['method']:<34} {r['build_ms']:>8.2f} {r['query_ms_per_view']:>13.3f} "
+            f"{r['build_query_ms_per_view']:>11.3f} {r['query_ratio_to_ours']:>6.2f} "
+            f"{r['agree']['sets']:>7.4f}  {renders}",
+            flush=True,
+        )
+
+
+def markdown_report(rows: list[dict[str, Any]], command: str, machine_note: str = "") -> str:
+    """The benchmark rows as markdown: the speed table, the neighbour-search table per
+    config, then the roofline line."""
+    renders = [r for r in rows if r.get("op") == "render_view"]
+    knn = [r for r in rows if r.get("op") == "knn_view"]
+    roof = next((r for r in rows if r.get("op") == "matmul_2048"), None)
+    first = renders[0] if renders else {}
+    v = first.get("versions", roof["versions"] if roof else {})
+    sz = first.get("sizes", {})
+    lines = [
+        "# Model benchmark",
+        "",
+        f"Made by `{command}` ({first.get('device', '?')}, threads: {first.get('threads', '?')}; "
+        f"torch {v.get('torch')}, taichi {v.get('taichi')}, scipy {v.get('scipy')}, "
+        f"scikit-learn {v.get('sklearn')}; {v.get('cpu')}"
+        f"{'; ' + machine_note if machine_note else ''}). "
+        f"One batch of {sz.get('views', '?')} future views (candidates: "
+        f"{sz.get('candidates', '?')}, x 12 views, 7 x 7 rays each) on "
+        f"{sz.get('cloud_points', '?')} features; medians "
+        "over repeats, divided by the views. Timings on a shared machine vary by tens of "
+        "percent between runs: compare the ratios within one run.",
+        "",
+        "| config | dtype | variant | ms/view | iqr | samples/ray | MLP GFLOP/s | % of roofline "
+        "| non-MLP share | cos to fp32 (views, min) | cos to exact (views, min) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in renders:
+        lines.append(
+            f"| {r['config']} | {r['dtype']} | {r['variant']} | {r['ms_per_view']:.2f} | "
+            f"{r['iqr_ms_per_view']:.2f} | {r['samples_per_ray']:.1f} | "
+            f"{_fmt(r['mlp_gflops'], '.0f')} | {_fmt(100 * r['mlp_roofline_fraction'], '.0f')} | "
+            f"{_fmt(100 * r['non_mlp_fraction'], '.1f')} % | "
+            f"{_fmt(_cos_min(r, 'cos_to_fp32'), '.5f')} | "
+            f"{_fmt(_cos_min(r, 'cos_to_exact'), '.5f')} |"
+        )
+    ert = [r for r in renders if r["variant"] == "ert"]
+    if ert:
+        r = ert[0]
+        lines += [
+            "",
+            f"`ert`: kept samples evaluated front to back, {r['ert_round']} per ray per round; "
+            f"a ray is dropped once its transmittance is below {r['ert_threshold']:g}. "
+            "samples/ray counts the samples that went through the MLP: "
+            + ", ".join(
+                f"{100 * e['evaluated_fraction']:.1f} % of the kept ({e['config']}, {e['dtype']})"
+                for e in ert
+            )
+            + ".",
+        ]
+    for cname in dict.fromkeys(r["config"] for r in knn):
+        group = [r for r in knn if r["config"] == cname]
+        s = group[0]["sizes"]
+        dtypes = list(group[0]["render_ms_per_view"])
+        lines += [
+            "",
+            f"Neighbour search, `{cname}` config: the {s['n_queries']} kept samples of the "
+            f"`exact` render ({s['queries_per_view']:.0f} per view) against {s['n_points']} "
+            f"points, K = {s['k']} within R = {s['radius']:g} m. Render ms/view = the "
+            "`exact` render with this search in place of `radius_knn` (render - knn stage + "
+            "query; the index built once per cloud as the grid is, and, in brackets, with its "
+            "build spread over the views), and its ratio to the measured render.",
+            "",
+            "| method | build ms | query ms/view | build+query ms/view | query x ours | "
+            "agree (sets) | agree (ties aside) | "
+            + " | ".join(f"render {d} ms/view" for d in dtypes)
+            + " |",
+            "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(dtypes),
+        ]
+        for r in group:
+            cells = " | ".join(
+                f"{r['render_ms_per_view'][d]:.2f} ({r['render_ms_per_view_with_build'][d]:.2f}) "
+                f"{r['render_ratio_to_ours'][d]:.3f}x"
+                for d in dtypes
+            )
+            lines.append(
+                f"| {r['method']} | {r['build_ms']:.2f} | {r['query_ms_per_view']:.3f} | "
+                f"{r['build_query_ms_per_view']:.3f} | {r['query_ratio_to_ours']:.2f}x | "
+                f"{r['agree']['sets']:.4f} | {r['agree'].get('ties_aside', float('nan')):.4f} "
+                f"| {cells} |"
+            )
+    if roof is not None:
+        g = roof["gflops"]
+        lines += [
+            "",
+            f"Roofline (2048^3 torch matrix product, same run): fp32 {g['fp32']:.0f} GFLOP/s, "
+            f"bf16 {g['bf16']:.0f} GFLOP/s.",
+        ]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="hnr-bench --model", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_model.json"))
-    parser.add_argument("--threads", type=int, default=2, help="torch / Taichi CPU threads")
+    parser.add_argument(
+        "--markdown",
+        type=Path,
+        default=None,
+        help="also write the speed and neighbour-search tables as markdown to this path",
+    )
+    parser.add_argument("--threads", type=int, default=2, help="torch / Taichi / peer threads")
     parser.add_argument("--repeats", type=int, default=3, help="timed renders per row")
     parser.add_argument("--steps", type=int, default=15, help="steps x 588 cloud features")
     parser.add_argument("--candidates", type=int, default=4, help="candidates x 12 views")
@@ -187,16 +491,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dtypes", default="fp32,bf16", help="comma list: fp32, bf16")
     parser.add_argument(
         "--variants",
-        default="exact,cap8",
+        default="exact,cap8,ert",
         help=f"comma list of {', '.join(VARIANTS)} (exact sparse sampling, the authors' cap "
-        "of 8 samples per ray, dense: every sample through the MLP)",
+        "of 8 samples per ray, early ray termination, dense: every sample through the MLP)",
+    )
+    parser.add_argument(
+        "--ert-threshold",
+        type=float,
+        default=1e-3,
+        help="ert: drop a ray once its transmittance is below this",
+    )
+    parser.add_argument("--ert-round", type=int, default=16, help="ert: samples per ray per round")
+    parser.add_argument(
+        "--no-knn-peers",
+        action="store_true",
+        help="skip the neighbour-search rows (radius_knn vs scipy cKDTree and sklearn)",
     )
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="small config, fp32+bf16, 1 repeat")
-    args = parser.parse_args(argv)
+    args = parser.parse_args(args_in)
     if args.threads < 1:
         parser.error(f"--threads: expected an int >= 1, got {args.threads}")
+    if not 0.0 < args.ert_threshold < 1.0:
+        parser.error(f"--ert-threshold: expected a value in (0, 1), got {args.ert_threshold}")
+    if args.ert_round < 1:
+        parser.error(f"--ert-round: expected an int >= 1, got {args.ert_round}")
     configs = ["small"] if args.quick else [c for c in args.configs.split(",") if c]
     dtypes = [d for d in args.dtypes.split(",") if d]
     variants = [v for v in args.variants.split(",") if v]
@@ -208,6 +528,8 @@ def main(argv: list[str] | None = None) -> int:
         bad = [v for v in vals if v not in allowed]
         if bad or not vals:
             parser.error(f"{name}: expected a comma list of {allowed}, got {bad or vals}")
+    # exact first: the other variants report their cosine similarity to it
+    variants = sorted(dict.fromkeys(variants), key=lambda v: v != "exact")
     repeats = 1 if args.quick else max(1, args.repeats)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -220,6 +542,7 @@ def main(argv: list[str] | None = None) -> int:
     from hnr_taichi.model import HNR, HNRConfig
 
     ht.init("cuda" if device.type == "cuda" else "cpu")
+    load_start = os.getloadavg()[0]
     versions = _versions()
     rows: list[dict[str, Any]] = []
     cloud, walk = house_cloud(args.steps, args.seed, device)
@@ -245,25 +568,39 @@ def main(argv: list[str] | None = None) -> int:
         f"{'samp/ray':>8} "
         f"{'MLP GF/s':>8} {'roof%':>5} {'non-MLP%':>8}  breakdown ms/view"
     )
-    print(header)
     for cname in configs:
+        print(header)
+        exact_out: dict[str, Any] = {}  # dtype -> the exact render's output
+        exact_rows: dict[str, dict[str, Any]] = {}  # dtype -> the exact render's row
+        exact_model = exact_prepared = None
         for variant in variants:
             overrides = {"dropout": 0.0}
             if variant == "dense":
                 overrides["sample_radius"] = 1e3  # keep every sample: no sparse culling
             base = HNRConfig.paper if cname == "paper" else HNRConfig.small
             cfg = base(**overrides)
-            torch.manual_seed(args.seed)
+            torch.manual_seed(args.seed)  # same weights for every variant
             model = HNR(cfg).to(device).eval()
             t0 = time.perf_counter()
             prepared = model.prepare(cloud)
             _sync(device)
             grid_ms = 1e3 * (time.perf_counter() - t0)
+            if variant == "exact":
+                exact_model, exact_prepared = model, prepared
             reference = None
             for dname in dtypes:
                 model.set_precision(dname)
                 reps = 1 if variant == "dense" else repeats
-                out, st, stages = bench_one(model, prepared, poses, variant, reps, device)
+                out, st, stages = bench_one(
+                    model,
+                    prepared,
+                    poses,
+                    variant,
+                    reps,
+                    device,
+                    ert_threshold=args.ert_threshold,
+                    ert_round=args.ert_round,
+                )
                 per_view = st["median_ms"] / n_views
                 breakdown = {k: 1e3 * v / n_views for k, v in stages.items()}
                 mlp_s = stages.get("mlp", 0.0)
@@ -293,6 +630,15 @@ def main(argv: list[str] | None = None) -> int:
                     "threads": args.threads,
                     "versions": versions,
                 }
+                if variant == "ert":
+                    with torch.no_grad():
+                        kept = model.sample(prepared, poses).t.shape[0]
+                    row.update(
+                        ert_threshold=args.ert_threshold,
+                        ert_round=args.ert_round,
+                        kept_samples_per_ray=kept / (n_views * 49),
+                        evaluated_fraction=out.n_samples / kept if kept else float("nan"),
+                    )
                 if dname == "fp32":
                     reference = out
                 elif reference is not None:
@@ -301,11 +647,26 @@ def main(argv: list[str] | None = None) -> int:
                         "regions": _cos(out.regions, reference.regions),
                         "rendered": _cos(out.rendered, reference.rendered),
                     }
+                if variant == "exact":
+                    exact_out[dname], exact_rows[dname] = out, row
+                elif dname in exact_out:
+                    ref = exact_out[dname]
+                    row["cos_to_exact"] = {
+                        "views": _cos(out.views, ref.views),
+                        "regions": _cos(out.regions, ref.regions),
+                        "rendered": _cos(out.rendered, ref.rendered),
+                    }
                 rows.append(row)
                 atomic_write_json(args.out, rows, indent=1)
                 parts = " ".join(f"{k} {v:.2f}" for k, v in breakdown.items() if k != "rays")
-                cos = row.get("cos_to_fp32", {}).get("views", {}).get("min")
-                cos_txt = f"  cos(bf16, fp32) views min {cos:.5f}" if cos is not None else ""
+                notes = []
+                cos = _cos_min(row, "cos_to_fp32")
+                if cos is not None:
+                    notes.append(f"cos(bf16, fp32) views min {cos:.5f}")
+                cos = _cos_min(row, "cos_to_exact")
+                if cos is not None:
+                    notes.append(f"cos({variant}, exact) views min {cos:.5f}")
+                cos_txt = "".join("  " + n for n in notes)
                 print(
                     f"{cname:<6} {dname:<5} {variant:<6} {per_view:>8.2f} "
                     f"{row['iqr_ms_per_view']:>6.2f} {st['min_ms'] / n_views:>7.2f} "
@@ -314,8 +675,26 @@ def main(argv: list[str] | None = None) -> int:
                     f"{100 * non_mlp:>8.1f}  {parts}{cos_txt}",
                     flush=True,
                 )
+        if not args.no_knn_peers and exact_model is not None:
+            knn_rows = bench_neighbor_search(
+                exact_model, exact_prepared, poses, exact_rows, repeats, args.threads, device
+            )
+            for r in knn_rows:
+                r.update(config=cname, versions=versions)
+            rows.extend(knn_rows)
+            atomic_write_json(args.out, rows, indent=1)
+            print_knn_rows(cname, knn_rows)
+        elif not args.no_knn_peers:
+            print(f"neighbour search rows of {cname} skipped: they need the exact variant")
     atomic_write_json(args.out, rows, indent=1)
     print(f"wrote {len(rows)} rows to {args.out}")
+    if args.markdown is not None:
+        from .bench import atomic_open_text
+
+        command = "hnr-bench --model " + " ".join(args_in)
+        load = f"load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end"
+        atomic_open_text(args.markdown, markdown_report(rows, command.strip(), load))
+        print(f"wrote {args.markdown}")
     return 0
 
 

@@ -20,6 +20,7 @@ from .render import (
     prepare_rgb_cloud,
     render_feature_rays,
     render_rgbd_rays,
+    sample_feature_rays,
 )
 from .synthetic import candidate_poses, random_feature_cloud
 from .timing import StageTimer
@@ -51,4 +52,5 @@ __all__ = [
     "relative_encoding",
     "render_feature_rays",
     "render_rgbd_rays",
+    "sample_feature_rays",
 ]

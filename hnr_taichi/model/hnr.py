@@ -14,7 +14,7 @@ from torch import nn
 from .. import geometry
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..feature_cloud import FeatureCloud, RGBPointCloud
-from ..ops import HashGrid
+from ..ops import HashGrid, RaySamples
 from .config import PRECISIONS, HNRConfig
 from .embedding import NeighborEncoder
 from .losses import hnr_losses
@@ -26,6 +26,7 @@ from .render import (
     prepare_rgb_cloud,
     render_feature_rays,
     render_rgbd_rays,
+    sample_feature_rays,
 )
 from .timing import StageTimer, stage
 
@@ -46,7 +47,8 @@ class RenderedViews(NamedTuple):
         depth: ``[n_views, H, W]`` rendered z-depth of each region ray (0 where empty).
         rendered: ``[n_views, H, W, D]`` composited region features before the view encoder.
         opacity: ``[n_views, H, W]`` accumulated opacity of each region ray.
-        n_samples: kept ray samples in total (an int).
+        n_samples: ray samples that went through MLP_feature in total (an int): the kept
+            samples, fewer with early ray termination.
     """
 
     regions: torch.Tensor
@@ -181,6 +183,37 @@ class HNR(nn.Module):
         return prepare_cloud(cloud, self.cfg, self._dtype, self._device, grid)
 
     # ------------------------------------------------------------------ rendering
+    def _view_rays(
+        self, m: torch.Tensor, timer: StageTimer | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One ray per region of each view ``m [n_views, 4, 4]``: ``origins [n_rays, 3]``,
+        unit ``directions [n_rays, 3]`` and ``cos [n_views, H, W]`` (distance -> z-depth)."""
+        g = self.cfg.grid_size
+        with stage(timer, "rays"):
+            origins, dirs = geometry.camera_rays(m, g, g, self.cfg.hfov_deg, normalize=True)
+            cos = (dirs * m[:, None, None, :3, 2]).sum(-1)
+            return origins.reshape(-1, 3).contiguous(), dirs.reshape(-1, 3).contiguous(), cos
+
+    def sample(
+        self,
+        cloud: FeatureCloud | PreparedCloud,
+        poses: Any,
+        grid: HashGrid | None = None,
+        *,
+        max_samples_per_ray: int | None = None,
+    ) -> RaySamples:
+        """The kept ray samples of :meth:`render` for the same arguments (its sampling stage).
+
+        Their ``positions [n_samples, 3]`` are the queries of the renderer's neighbour search,
+        ``radius_knn(grid, positions, cfg.k_neighbors, cfg.knn_radius)``; rays are ordered by
+        view, then region row-major (``n_rays = n_views * H * W``). Not differentiable.
+        """
+        cfg = self.cfg
+        pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
+        origins, dirs, _ = self._view_rays(_as_poses(poses, self._dtype, self._device))
+        cap = cfg.max_samples_per_ray if max_samples_per_ray is None else max_samples_per_ray
+        return sample_feature_rays(pc, origins, dirs, cfg, max_per_ray=cap)
+
     def render(
         self,
         cloud: FeatureCloud | PreparedCloud,
@@ -189,6 +222,8 @@ class HNR(nn.Module):
         *,
         max_samples_per_ray: int | None = None,
         fused: bool = True,
+        early_termination: float | None = None,
+        termination_round: int = 16,
         timer: StageTimer | None = None,
     ) -> RenderedViews:
         """Render ``H x W`` region features and the view features of future views.
@@ -202,21 +237,33 @@ class HNR(nn.Module):
             grid: a prebuilt hash grid of the cloud (else built here).
             max_samples_per_ray: override of ``cfg.max_samples_per_ray``.
             fused: the exact fused input layer (default) or the explicit path (reference).
+            early_termination: None (default) = every kept sample through MLP_feature. A
+                transmittance threshold in (0, 1), e.g. 1e-3 = early ray termination, for
+                inference only: each ray's kept samples are evaluated front to back,
+                ``termination_round`` per ray per round, and a ray is dropped once its
+                transmittance is below the threshold. Per ray, ``rendered`` then differs from
+                the exact render by at most the threshold times the largest ``|r_n|`` of the
+                dropped samples, ``depth`` by the threshold times ``cfg.far`` and ``opacity`` by
+                the threshold (see :func:`render_feature_rays`); ``n_samples`` counts the
+                samples evaluated.
+            termination_round: samples per ray per round of early termination.
             timer: optional :class:`StageTimer` for a per-stage breakdown.
 
         Returns:
-            :class:`RenderedViews`. Differentiable w.r.t. the parameters. An empty cloud or a
-            ray with no feature within ``R_hat`` renders zeros (never NaN).
+            :class:`RenderedViews`. Differentiable w.r.t. the parameters (without
+            ``early_termination``). An empty cloud or a ray with no feature within ``R_hat``
+            renders zeros (never NaN).
+
+        Raises:
+            ValueError: ``early_termination`` outside (0, 1), ``termination_round`` < 1, or
+                ``early_termination`` with grad mode on and parameters that require grad
+                (call it under ``torch.no_grad()``).
         """
         cfg = self.cfg
         pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
         m = _as_poses(poses, self._dtype, self._device)
         n_views, g = m.shape[0], cfg.grid_size
-        with stage(timer, "rays"):
-            origins, dirs = geometry.camera_rays(m, g, g, cfg.hfov_deg, normalize=True)
-            cos = (dirs * m[:, None, None, :3, 2]).sum(-1)  # distance -> z-depth
-            origins = origins.reshape(-1, 3).contiguous()
-            dirs = dirs.reshape(-1, 3).contiguous()
+        origins, dirs, cos = self._view_rays(m, timer)
         cap = cfg.max_samples_per_ray if max_samples_per_ray is None else max_samples_per_ray
         rays = render_feature_rays(
             pc,
@@ -228,6 +275,8 @@ class HNR(nn.Module):
             bf16=self._bf16(),
             max_per_ray=cap,
             fused=fused,
+            early_termination=early_termination,
+            termination_round=termination_round,
             timer=timer,
         )
         rendered = rays.values.reshape(n_views, cfg.n_regions, cfg.feature_dim)

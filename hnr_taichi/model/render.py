@@ -13,7 +13,7 @@ from typing import NamedTuple
 import torch
 
 from ..feature_cloud import FeatureCloud, RGBPointCloud
-from ..ops import HashGrid, build_hash_grid, composite, radius_knn, sample_rays
+from ..ops import HashGrid, RaySamples, build_hash_grid, composite, radius_knn, sample_rays
 from .config import HNRConfig
 from .embedding import NeighborEncoder, gather_neighbors, ray_headings, relative_encoding
 from .fused import fused_input_layer, fused_tables
@@ -28,6 +28,7 @@ __all__ = [
     "prepare_rgb_cloud",
     "render_feature_rays",
     "render_rgbd_rays",
+    "sample_feature_rays",
 ]
 
 logger = logging.getLogger(__name__)
@@ -67,7 +68,8 @@ class RayRender(NamedTuple):
 
     Fields: ``values [n_rays, c]`` (region latents or colours), ``depth [n_rays]`` (expected
     distance along the unit ray, ``sum_n w_n t_n``; 0 on empty rays), ``opacity [n_rays]``,
-    ``n_samples`` (kept samples, an int).
+    ``n_samples`` (samples evaluated by the MLP, an int: the kept samples, or fewer with early
+    ray termination).
     """
 
     values: torch.Tensor
@@ -175,16 +177,16 @@ def _relative(
     return relative_encoding(positions, headings, nb[..., :3], nb[..., 3], nb[..., 4])
 
 
-def _sample(
+def _sample_rays(
     cloud: PreparedCloud,
     origins: torch.Tensor,
     directions: torch.Tensor,
     cfg: HNRConfig,
     max_per_ray: int | None,
     timer: StageTimer | None,
-):
+) -> RaySamples:
     with stage(timer, "sampling"):
-        samples = sample_rays(
+        return sample_rays(
             cloud.grid,
             origins,
             directions,
@@ -194,10 +196,43 @@ def _sample(
             cfg.sample_radius,
             max_per_ray=max_per_ray,
         )
+
+
+def _sample(
+    cloud: PreparedCloud,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    cfg: HNRConfig,
+    max_per_ray: int | None,
+    timer: StageTimer | None,
+):
+    samples = _sample_rays(cloud, origins, directions, cfg, max_per_ray, timer)
     with stage(timer, "knn"):
         nb = radius_knn(cloud.grid, samples.positions, cfg.k_neighbors, cfg.knn_radius)
     headings = ray_headings(directions)[samples.ray_indices]
     return samples, nb, headings
+
+
+def sample_feature_rays(
+    cloud: PreparedCloud,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    cfg: HNRConfig,
+    *,
+    max_per_ray: int | None = None,
+) -> RaySamples:
+    """The kept samples that :func:`render_feature_rays` evaluates (its sampling stage).
+
+    Args:
+        cloud: from :func:`prepare_cloud`.
+        origins, directions: ``[n_rays, 3]`` in the cloud's dtype.
+        max_per_ray: cap on kept samples per ray (None = all).
+
+    Returns:
+        :class:`hnr_taichi.ops.RaySamples`: ``positions [n_samples, 3]`` are the queries of the
+        renderer's ``radius_knn(cloud.grid, positions, cfg.k_neighbors, cfg.knn_radius)``.
+    """
+    return _sample_rays(cloud, origins, directions, cfg, max_per_ray, None)
 
 
 def _composite(sigma, values, samples, timer, dtype) -> tuple:
@@ -213,6 +248,88 @@ def _composite(sigma, values, samples, timer, dtype) -> tuple:
     return out
 
 
+def _feature_values(
+    cloud: PreparedCloud,
+    samples: RaySamples,
+    headings: torch.Tensor,
+    idx: torch.Tensor,
+    encoder: NeighborEncoder,
+    mlp: FeatureMLP,
+    cfg: HNRConfig,
+    tables,
+    bf16: bool,
+    timer: StageTimer | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """MLP_feature over ``samples`` in chunks: ``latent [n_samples, D]``, ``sigma [n_samples]``.
+
+    ``headings [n_samples]`` and ``idx [n_samples, K]`` belong to the samples; ``tables`` are
+    the fused tables of the cloud (None = the explicit encoder path).
+    """
+    device = cloud.positions.device
+    latents, sigmas = [], []
+    for lo, hi in _chunks(samples.t.shape[0], cfg.mlp_chunk):
+        pos, head, nb_idx = samples.positions[lo:hi], headings[lo:hi], idx[lo:hi]
+        if tables is not None:
+            with stage(timer, "gather"):
+                rel = _relative(cloud, pos, head, nb_idx)
+            with stage(timer, "mlp"), _autocast(device, bf16):
+                r, s = mlp.head(fused_input_layer(tables, mlp.input, nb_idx, rel))
+        else:
+            with stage(timer, "gather"), _autocast(device, bf16):
+                x = _encode_neighbors(cloud, encoder, pos, head, nb_idx)
+            with stage(timer, "mlp"), _autocast(device, bf16):
+                r, s = mlp(x)
+        latents.append(r)
+        sigmas.append(s)
+    latent = latents[0] if len(latents) == 1 else torch.cat(latents)
+    sigma = sigmas[0] if len(sigmas) == 1 else torch.cat(sigmas)
+    return latent, sigma
+
+
+def check_early_termination(early_termination: object, termination_round: object) -> None:
+    """Validate the early-termination arguments of :func:`render_feature_rays`.
+
+    Raises:
+        TypeError / ValueError: ``early_termination`` is not None or a number in (0, 1), or
+            ``termination_round`` is not an int >= 1.
+    """
+    if early_termination is not None:
+        if isinstance(early_termination, bool) or not isinstance(early_termination, (int, float)):
+            raise TypeError(
+                "early_termination: expected None or a transmittance threshold in (0, 1), "
+                f"got {type(early_termination).__name__}"
+            )
+        if not 0.0 < float(early_termination) < 1.0:
+            raise ValueError(
+                "early_termination: expected None or a transmittance threshold in (0, 1), "
+                f"got {early_termination!r}"
+            )
+    if (
+        isinstance(termination_round, bool)
+        or not isinstance(termination_round, int)
+        or termination_round < 1
+    ):
+        raise ValueError(
+            f"termination_round: expected an int >= 1 (samples per ray per round), "
+            f"got {termination_round!r}"
+        )
+
+
+def _check_inference_only(cloud: PreparedCloud, *modules: torch.nn.Module) -> None:
+    if not torch.is_grad_enabled():
+        return
+    needs_grad = cloud.features.requires_grad or any(
+        p.requires_grad for m in modules for p in m.parameters()
+    )
+    if needs_grad:
+        raise ValueError(
+            "early_termination: expected inference (torch.no_grad() or torch.inference_mode(), "
+            "or parameters with requires_grad=False), got grad mode on with parameters that "
+            "require grad; early termination drops samples, so its gradients would be those "
+            "of a truncated sum"
+        )
+
+
 def render_feature_rays(
     cloud: PreparedCloud,
     origins: torch.Tensor,
@@ -224,6 +341,8 @@ def render_feature_rays(
     bf16: bool = False,
     max_per_ray: int | None = None,
     fused: bool = True,
+    early_termination: float | None = None,
+    termination_round: int = 16,
     timer: StageTimer | None = None,
 ) -> RayRender:
     """Region features of rays: ``R = sum_n tau_n (1 - exp(-sigma_n Delta_n)) r_n``.
@@ -238,39 +357,128 @@ def render_feature_rays(
         max_per_ray: cap on kept samples per ray (None = all; the authors' code uses 8).
         fused: evaluate the encoder and the MLP's input layer through
             :mod:`hnr_taichi.model.fused` (exact, much cheaper); False = the explicit path.
+        early_termination: None = every kept sample goes through the MLP. A threshold in
+            (0, 1) = early ray termination (inference only): the kept samples of each ray are
+            evaluated front to back, ``termination_round`` per ray per round (neighbours, MLP,
+            compositing), and a ray whose transmittance has fallen below the threshold is
+            dropped before the next round. Each ray's result differs from the exact one by at
+            most ``T_drop * max |r_n|`` (values), ``T_drop * far`` (depth) and ``T_drop``
+            (opacity), with ``T_drop < early_termination`` its transmittance when dropped.
+        termination_round: samples per ray per round of early termination.
         timer: optional :class:`StageTimer`.
 
     Returns:
-        :class:`RayRender` with ``values [n_rays, D]``; differentiable w.r.t. the encoder and
-        MLP parameters and the cloud features. Rays with no kept sample give zeros.
+        :class:`RayRender` with ``values [n_rays, D]``; ``n_samples`` counts the samples that
+        went through the MLP. Differentiable w.r.t. the encoder and MLP parameters and the
+        cloud features (not with ``early_termination``). Rays with no kept sample give zeros.
+
+    Raises:
+        ValueError: ``early_termination`` is given while grad mode is on and the encoder, the
+            MLP or the cloud features require grad.
     """
+    check_early_termination(early_termination, termination_round)
     dtype = cloud.positions.dtype
-    samples, nb, headings = _sample(cloud, origins, directions, cfg, max_per_ray, timer)
-    n = samples.t.shape[0]
     device = cloud.positions.device
+    if early_termination is not None:
+        _check_inference_only(cloud, encoder, mlp)
+        samples = _sample_rays(cloud, origins, directions, cfg, max_per_ray, timer)
+    else:
+        samples, nb, headings = _sample(cloud, origins, directions, cfg, max_per_ray, timer)
     tables = None
     if fused:
         with stage(timer, "mlp"), _autocast(device, bf16):
             tables = fused_tables(encoder, mlp.input, cloud.features, cfg.k_neighbors)
-    latents, sigmas = [], []
-    for lo, hi in _chunks(n, cfg.mlp_chunk):
-        pos, head, idx = samples.positions[lo:hi], headings[lo:hi], nb.idx[lo:hi]
-        if tables is not None:
-            with stage(timer, "gather"):
-                rel = _relative(cloud, pos, head, idx)
-            with stage(timer, "mlp"), _autocast(device, bf16):
-                r, s = mlp.head(fused_input_layer(tables, mlp.input, idx, rel))
-        else:
-            with stage(timer, "gather"), _autocast(device, bf16):
-                x = _encode_neighbors(cloud, encoder, pos, head, idx)
-            with stage(timer, "mlp"), _autocast(device, bf16):
-                r, s = mlp(x)
-        latents.append(r)
-        sigmas.append(s)
-    latent = latents[0] if len(latents) == 1 else torch.cat(latents)
-    sigma = sigmas[0] if len(sigmas) == 1 else torch.cat(sigmas)
+    if early_termination is not None:
+        return _render_in_rounds(
+            cloud,
+            samples,
+            ray_headings(directions),
+            encoder,
+            mlp,
+            cfg,
+            tables,
+            bf16,
+            float(early_termination),
+            termination_round,
+            timer,
+        )
+    latent, sigma = _feature_values(
+        cloud, samples, headings, nb.idx, encoder, mlp, cfg, tables, bf16, timer
+    )
     out = _composite(sigma, latent, samples, timer, dtype)
-    return RayRender(out.values, out.depth, out.opacity, n)
+    return RayRender(out.values, out.depth, out.opacity, samples.t.shape[0])
+
+
+def _render_in_rounds(
+    cloud: PreparedCloud,
+    samples: RaySamples,
+    ray_heading: torch.Tensor,
+    encoder: NeighborEncoder,
+    mlp: FeatureMLP,
+    cfg: HNRConfig,
+    tables,
+    bf16: bool,
+    threshold: float,
+    per_round: int,
+    timer: StageTimer | None,
+) -> RayRender:
+    """Early ray termination over packed ``samples`` (``ray_heading [n_rays]``).
+
+    Round j evaluates the samples of rank ``j * per_round .. (j + 1) * per_round - 1`` of every
+    live ray, composites them on their own (transmittance restarting at 1), and adds them to
+    the running result scaled by the ray's transmittance before the round:
+    ``T_ray * sum_i T'_i (1 - exp(-sigma_i delta_i)) v_i`` with ``T_ray T'_i`` the exact
+    transmittance of sample i. ``T_ray`` is kept as the optical depth ``sum sigma delta``.
+    """
+    dtype = cloud.positions.dtype
+    device = cloud.positions.device
+    n_rays, n = samples.n_rays, samples.t.shape[0]
+    ri = samples.ray_indices
+    with stage(timer, "sampling"):
+        counts = torch.bincount(ri, minlength=n_rays)
+        starts = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(n, device=device) - starts[ri]
+    values = torch.zeros(n_rays, cfg.feature_dim, dtype=dtype, device=device)
+    depth = torch.zeros(n_rays, dtype=dtype, device=device)
+    opacity = torch.zeros(n_rays, dtype=dtype, device=device)
+    optical = torch.zeros(n_rays, dtype=dtype, device=device)  # sum sigma delta so far
+    live = counts > 0
+    evaluated = 0
+    n_rounds = -(-int(counts.max()) // per_round) if n > 0 else 0
+    for j in range(n_rounds):
+        with stage(timer, "sampling"):
+            pick = (rank >= j * per_round) & (rank < (j + 1) * per_round) & live[ri]
+            sel = pick.nonzero(as_tuple=True)[0]
+        if sel.numel() == 0:
+            break
+        part = RaySamples(
+            ri[sel], samples.t[sel], samples.delta[sel], samples.positions[sel], n_rays
+        )
+        with stage(timer, "knn"):
+            nb = radius_knn(cloud.grid, part.positions, cfg.k_neighbors, cfg.knn_radius)
+        latent, sigma = _feature_values(
+            cloud,
+            part,
+            ray_heading[part.ray_indices],
+            nb.idx,
+            encoder,
+            mlp,
+            cfg,
+            tables,
+            bf16,
+            timer,
+        )
+        sigma = sigma.to(dtype)
+        out = _composite(sigma, latent, part, timer, dtype)
+        with stage(timer, "composite"):
+            trans = torch.exp(-optical)
+            values += trans[:, None] * out.values
+            depth += trans * out.depth
+            opacity += trans * out.opacity
+            optical.index_add_(0, part.ray_indices, sigma * part.delta)
+            live &= torch.exp(-optical) >= threshold
+        evaluated += int(sel.numel())
+    return RayRender(values, depth, opacity, evaluated)
 
 
 def _rgb_inputs(

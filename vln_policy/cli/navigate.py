@@ -289,11 +289,17 @@ def _run(args, t_start: float) -> int:
 
 
 def _auto_variant(policy: Path | None) -> str:
-    """The variant the (given or shipped) policy was trained for; single_view otherwise."""
+    """The variant the given policy was trained for; without one, the method's own variant
+    (HNR lookahead) when its policy is shipped, else single-view."""
     from vln_policy.cli.common import default_policy_path
     from vln_policy.train import load_policy_checkpoint
 
-    path = policy if policy is not None else default_policy_path("single_view")
+    path = policy
+    if path is None:
+        path = next(
+            (p for p in map(default_policy_path, ("hnr_lookahead", "single_view")) if p.is_file()),
+            None,
+        )
     if path is not None and Path(path).is_file():
         _, meta = load_policy_checkpoint(path)
         return meta.get("agent", {}).get("variant", "single_view")
