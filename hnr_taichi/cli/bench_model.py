@@ -23,6 +23,7 @@ ratios within one run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import platform
@@ -487,7 +488,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="timed renders per row")
     parser.add_argument("--steps", type=int, default=15, help="steps x 588 cloud features")
     parser.add_argument("--candidates", type=int, default=4, help="candidates x 12 views")
-    parser.add_argument("--configs", default="small,paper", help="comma list: small, paper")
+    parser.add_argument(
+        "--configs",
+        default="small,paper",
+        help="comma list: small, paper (random weights), trained (the --checkpoint's weights)",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="HNR checkpoint for the 'trained' config (trained densities: early termination "
+        "only drops samples with them)",
+    )
     parser.add_argument("--dtypes", default="fp32,bf16", help="comma list: fp32, bf16")
     parser.add_argument(
         "--variants",
@@ -520,8 +532,12 @@ def main(argv: list[str] | None = None) -> int:
     configs = ["small"] if args.quick else [c for c in args.configs.split(",") if c]
     dtypes = [d for d in args.dtypes.split(",") if d]
     variants = [v for v in args.variants.split(",") if v]
+    if ("trained" in configs) != (args.checkpoint is not None):
+        parser.error("--checkpoint: expected exactly when --configs lists 'trained'")
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        parser.error(f"--checkpoint: expected an HNR checkpoint file, got {str(args.checkpoint)!r}")
     for name, vals, allowed in (
-        ("--configs", configs, ("small", "paper")),
+        ("--configs", configs, ("small", "paper", "trained")),
         ("--dtypes", dtypes, ("fp32", "bf16")),
         ("--variants", variants, VARIANTS),
     ):
@@ -577,10 +593,19 @@ def main(argv: list[str] | None = None) -> int:
             overrides = {"dropout": 0.0}
             if variant == "dense":
                 overrides["sample_radius"] = 1e3  # keep every sample: no sparse culling
-            base = HNRConfig.paper if cname == "paper" else HNRConfig.small
-            cfg = base(**overrides)
-            torch.manual_seed(args.seed)  # same weights for every variant
-            model = HNR(cfg).to(device).eval()
+            if cname == "trained":
+                model = HNR.load(args.checkpoint, map_location=device)
+                cfg = dataclasses.replace(model.cfg, **overrides)
+                if cfg != model.cfg:
+                    state = model.state_dict()
+                    model = HNR(cfg).to(device)
+                    model.load_state_dict(state)
+                model = model.eval()
+            else:
+                base = HNRConfig.paper if cname == "paper" else HNRConfig.small
+                cfg = base(**overrides)
+                torch.manual_seed(args.seed)  # same weights for every variant
+                model = HNR(cfg).to(device).eval()
             t0 = time.perf_counter()
             prepared = model.prepare(cloud)
             _sync(device)
