@@ -31,7 +31,7 @@ def _compare(out, ref, atol):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=atol, msg=name)
 
 
-@pytest.mark.parametrize("c", [1, 3, 16])
+@pytest.mark.parametrize("c", [1, 3, 16, 40])
 def test_forward_backward_match_reference(c):
     sig, val, delta, ri, n_rays, t = _packed(50, 40, c, empty_every=7)
     out = ht.composite(sig, val, delta, ri, n_rays, t=t)
@@ -137,3 +137,31 @@ def test_weight_properties(n_rays, max_samples, c, seed):
     same = ri[1:] == ri[:-1]
     assert (trans[1:][same] <= trans[:-1][same]).all()  # non-increasing within a ray
     assert ((trans > 0) & (trans <= 1)).all()
+
+
+@pytest.mark.gradcheck
+def test_gradcheck_float64_wide_values():
+    """From 32 channels the values take the CSR-product path: gradients to sigma chain
+    through the weights."""
+    sig, val, delta, ri, n_rays, t = _packed(5, 6, 33, seed=6, empty_every=4)
+
+    def f(s, v):
+        return tuple(ht.composite(s, v, delta, ri, n_rays, t=t))
+
+    assert torch.autograd.gradcheck(f, (sig, val), eps=1e-6, atol=1e-8)
+
+
+def test_wide_strided_values_match_reference():
+    """A column slice of a wider tensor (as an MLP head's output) composites like a copy."""
+    sig, val, delta, ri, n_rays, t = _packed(30, 20, 65, seed=7, empty_every=5)
+    sliced = val[:, :64]
+    assert not sliced.is_contiguous()
+    out = ht.composite(sig, sliced, delta, ri, n_rays, t=t)
+    ref = reference.composite(sig, sliced.contiguous(), delta, ri, n_rays, t=t)
+    _compare(out, ref, 1e-12)
+    g = torch.Generator().manual_seed(2)
+    ups = [torch.randn(x.shape, generator=g, dtype=x.dtype) for x in out]
+    ga = torch.autograd.grad(out, (sig, val), ups)
+    gb = torch.autograd.grad(ref, (sig, val), ups)
+    for a, b in zip(ga, gb, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)

@@ -10,6 +10,7 @@ g_i = dL/dw_i + v_i . dL/dvalue_r + t_i dL/ddepth_r + dL/dopacity_r:
 """
 
 import functools
+import warnings
 
 import taichi as ti
 import torch
@@ -238,6 +239,45 @@ def _raise_input_errors(code: int) -> None:
         raise ValueError("ray_indices: expected a non-decreasing (packed) order")
 
 
+_WIDE_CHANNELS = 32  # from this many channels the values go through a sparse matrix product
+
+
+class _WeightedSegmentSum(torch.autograd.Function):
+    """``out[r] = sum_{i in ray r} w_i v_i`` as a CSR matrix product (no copy of ``values``).
+
+    Wide values (HNR's 512-D latents, a column slice of the MLP's output) cost the Taichi
+    kernel a contiguous copy and a channel loop; the CSR product reads them strided. The
+    backward is two gathers: ``d_v_i = w_i g_r``, ``d_w_i = <v_i, g_r>``.
+    """
+
+    @staticmethod
+    def forward(ctx, weights, values, offsets, ray_indices):
+        n_rays, n = offsets.shape[0] - 1, weights.shape[0]
+        w = weights.detach()
+        v = values.detach()
+        if n_rays == 0 or n == 0:
+            out = v.new_zeros((n_rays, v.shape[1]))
+        else:
+            crow = offsets.to(torch.int64)
+            cols = torch.arange(n, dtype=torch.int64, device=w.device)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "CSR support is in beta"
+                m = torch.sparse_csr_tensor(crow, cols, w, size=(n_rays, n), check_invariants=False)
+                out = m @ v
+        ctx.save_for_backward(w, v, ray_indices)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        w, v, ri = ctx.saved_tensors
+        if w.shape[0] == 0:
+            return torch.zeros_like(w), torch.zeros_like(v), None, None
+        g_s = g.detach()[ri]  # [n_samples, c]
+        d_w = (v * g_s).sum(1) if ctx.needs_input_grad[0] else None
+        d_v = w[:, None] * g_s if ctx.needs_input_grad[1] else None
+        return d_w, d_v, None, None
+
+
 def composite_packed(
     sigmas: torch.Tensor,
     values: torch.Tensor,
@@ -254,6 +294,14 @@ def composite_packed(
     has_t = t is not None
     t_arg = t.detach().contiguous() if has_t else deltas.new_zeros((1,))
     ri = None if ray_indices is None else ray_indices.detach().contiguous()
-    return _CompositeFunction.apply(
-        sigmas, values, deltas.detach().contiguous(), t_arg, offsets.contiguous(), ri, has_t
-    )
+    dl, offs = deltas.detach().contiguous(), offsets.contiguous()
+    if values.dim() == 2 and values.shape[1] >= _WIDE_CHANNELS and ri is not None:
+        # the kernel composites weights, transmittance, opacity and depth (one dummy channel);
+        # the values go through the CSR product, which autograd chains to the weights
+        dummy = sigmas.detach().new_zeros((sigmas.shape[0], 1))
+        _, w, trans, opacity, depth = _CompositeFunction.apply(
+            sigmas, dummy, dl, t_arg, offs, ri, has_t
+        )
+        out = _WeightedSegmentSum.apply(w, values, offs, ri.to(torch.int64))
+        return out, w, trans, opacity, depth
+    return _CompositeFunction.apply(sigmas, values, dl, t_arg, offs, ri, has_t)
