@@ -166,9 +166,13 @@ class FeatureCloud:
         ):
             if not isinstance(t, torch.Tensor):
                 raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+            if not t.is_floating_point():
+                raise TypeError(f"{name}: expected a floating-point tensor, got {t.dtype}")
         n = features.shape[0] if features.dim() == 2 else -1
-        if features.dim() != 2:
-            raise ValueError(f"features: expected shape [n_points, D], got {list(features.shape)}")
+        if features.dim() != 2 or features.shape[1] == 0:
+            raise ValueError(
+                f"features: expected shape [n_points, D] with D >= 1, got {list(features.shape)}"
+            )
         if positions.shape != (n, 3):
             raise ValueError(f"positions: expected shape [{n}, 3], got {list(positions.shape)}")
         if yaw.shape != (n,):
@@ -177,6 +181,10 @@ class FeatureCloud:
             raise ValueError(f"size: expected shape [{n}], got {list(size.shape)}")
         if step is None:
             step = torch.zeros(n, dtype=torch.int64)
+        if not isinstance(step, torch.Tensor):
+            raise TypeError(f"step: expected a torch.Tensor, got {type(step).__name__}")
+        if step.is_floating_point() or step.is_complex() or step.dtype == torch.bool:
+            raise TypeError(f"step: expected an integer tensor, got {step.dtype}")
         if step.shape != (n,):
             raise ValueError(f"step: expected shape [{n}], got {list(step.shape)}")
         self.features = features

@@ -9,10 +9,11 @@ and no temporary file behind, so readers never see half a file.
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -70,6 +71,55 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any, **dump_kwargs: Any
     with atomic_open(path, "w") as f:
         json.dump(obj, f, **dump_kwargs)
     return Path(path)
+
+
+def remove_stale_temporaries(path: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporary files that writes of ``path`` left behind when their process was
+    killed (SIGKILL leaves no chance to clean up); returns the paths removed.
+
+    Only for a file that one process writes at a time (a run's checkpoint, called when the run
+    starts): it would also remove the temporary file of a write in flight elsewhere.
+    """
+    target = Path(path)
+    directory = target.parent if str(target.parent) else Path(".")
+    removed = []
+    for tmp in directory.glob(f".{glob.escape(target.name)}.*.tmp"):
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
+
+def trim_jsonl(path: str | os.PathLike[str], keep: Callable[[dict[str, Any]], bool]) -> int:
+    """Rewrite a JSON-lines log atomically with only its complete records that ``keep`` accepts.
+
+    A run resumed from a checkpoint calls this so that what a killed run logged after its last
+    checkpoint (and a half-written last line) is dropped rather than logged twice. Lines that
+    are not JSON objects are dropped. A missing file stays missing.
+
+    Returns:
+        The number of lines dropped.
+    """
+    target = Path(path)
+    if not target.is_file():
+        return 0
+    lines = target.read_bytes().split(b"\n")
+    kept, dropped = [], 0
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except ValueError:
+            record = None
+        complete = i < len(lines) - 1  # the last piece has no newline: cut by a kill
+        if complete and isinstance(record, dict) and keep(record):
+            kept.append(line + b"\n")
+        else:
+            dropped += 1
+    if dropped:
+        atomic_write_bytes(target, *kept)
+    return dropped
 
 
 def _fsync_directory(directory: Path) -> None:

@@ -241,7 +241,8 @@ def lift_depth(
         hfov_deg: horizontal field of view of the depth map.
 
     Returns:
-        ``points [..., H, W, 3]`` and ``valid [..., H, W]`` (bool, depth > 0).
+        ``points [..., H, W, 3]`` and ``valid [..., H, W]`` (bool, finite depth > 0: NaN and
+        inf, as some sensors report for no return, are invalid too).
         Differentiable with respect to ``depth`` and ``poses``.
     """
     d = _as_float_tensor(depth, "depth")
@@ -258,7 +259,7 @@ def lift_depth(
     h, w = d.shape[-2:]
     o, r = camera_rays(m, h, w, hfov_deg)
     points = o + r * d[..., None]
-    return points, d > 0
+    return points, (d > 0) & torch.isfinite(d)
 
 
 def downsize_depth(
@@ -267,8 +268,9 @@ def downsize_depth(
     """Downsize z-depth ``[..., H, W]`` to ``[..., out_height, out_width]`` region depths.
 
     ``H`` and ``W`` must be multiples of the output size. Each output cell summarises its block
-    of pixels: ``"median"`` (default) or ``"mean"`` of the valid (> 0) pixels, or ``"center"``
-    (the pixel at the block centre). A block with fewer than half valid pixels gets 0 (no return).
+    of pixels: ``"median"`` (default) or ``"mean"`` of the valid (finite, > 0) pixels, or
+    ``"center"`` (the pixel at the block centre, 0 when invalid). A block with fewer than half
+    valid pixels gets 0 (no return).
     """
     d = _as_float_tensor(depth, "depth")
     out_height = _check_positive_int(out_height, "out_height")
@@ -283,12 +285,14 @@ def downsize_depth(
     bh, bw = h // out_height, w // out_width
     blocks = d.reshape(*d.shape[:-2], out_height, bh, out_width, bw).transpose(-3, -2)
     blocks = blocks.reshape(*d.shape[:-2], out_height, out_width, bh * bw)
-    valid = blocks > 0
+    valid = (blocks > 0) & torch.isfinite(blocks)
     frac = valid.to(d.dtype).mean(-1)
     if mode == "center":
-        out = blocks[..., (bh // 2) * bw + bw // 2]
+        c = (bh // 2) * bw + bw // 2
+        out = torch.where(valid[..., c], blocks[..., c], torch.zeros_like(blocks[..., c]))
     elif mode == "mean":
-        out = (blocks * valid).sum(-1) / valid.sum(-1).clamp(min=1)
+        kept = torch.where(valid, blocks, torch.zeros_like(blocks))
+        out = kept.sum(-1) / valid.sum(-1).clamp(min=1)
     elif mode == "median":
         masked = torch.where(valid, blocks, torch.full_like(blocks, float("nan")))
         out = torch.nan_to_num(torch.nanmedian(masked, dim=-1).values, nan=0.0)

@@ -45,6 +45,7 @@ from torch import nn
 from . import geometry
 from .checkpoint import git_revision, load_checkpoint, read_versions
 from .feature_cloud import FeatureCloud, RGBPointCloud, lift_features
+from .files import atomic_write_bytes, remove_stale_temporaries, trim_jsonl
 from .model import HNR, HNRConfig
 
 __all__ = [
@@ -536,9 +537,7 @@ def _dist_info() -> tuple[int, int]:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
-    os.replace(tmp, path)
+    atomic_write_bytes(path, (json.dumps(data, indent=1, default=str) + "\n").encode())
 
 
 def _write_run_files(cfg: PretrainConfig, hnr_cfg: HNRConfig, run_dir: Path, world: int) -> None:
@@ -678,6 +677,11 @@ def pretrain(
         net = nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
     model.train()
     log_path = run_dir / "log.jsonl"
+    if rank == 0:  # records a killed run wrote after its last checkpoint would come twice
+        remove_stale_temporaries(ckpt_path)
+        dropped = trim_jsonl(log_path, lambda record: int(record.get("step", 0)) <= step)
+        if dropped:
+            logger.info("dropped %d records of %s past step %d", dropped, log_path, step)
     start_time = time.monotonic()
     window: dict[str, list[float]] = {}
     window_views = 0

@@ -151,8 +151,14 @@ def _drive(
     turn_angle: float,
     tolerance: float,
     max_actions: int,
+    reuse_tree: bool = False,
 ) -> list[Action]:
     """The controller loop shared by `actions_to_target` and `VLNEnv.move_to`.
+
+    ``reuse_tree``: plan on one shortest-path tree rooted at the target (one Dijkstra per
+    target, `VLNEnv.move_to`) instead of a Dijkstra from the agent after every action
+    (`actions_to_target`, which writes the ground truth). Both follow shortest paths; they
+    break ties between equally short grid paths differently.
 
     ``pose()`` gives (position, heading); ``apply(action)`` steps and returns True when the
     caller must stop (episode over). A FORWARD that makes no progress (against a wall at a
@@ -161,7 +167,7 @@ def _drive(
     taken: list[Action] = []
     recovery: list[Action] = []
     failures = 0
-    cache: dict[str, Any] = {}
+    cache: dict[str, Any] | None = {} if reuse_tree else None
     while len(taken) < max_actions:
         p, h = pose()
         if recovery:
@@ -374,6 +380,7 @@ class VLNEnv:
             agent.turn_angle,
             tol,
             limit,
+            reuse_tree=True,
         )
 
     teleport = move_to  # ETPNav's "teleport" to a graph node, executed with low-level actions

@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions
+from hnr_taichi.files import atomic_write_json, remove_stale_temporaries, trim_jsonl
 from vln_policy.agent import VARIANTS, AgentConfig, LookaheadAgent, NavigationModels
 from vln_policy.env import EnvConfig, VLNEnv
 from vln_policy.episodes import read_episodes
@@ -178,11 +179,7 @@ def write_run_info(out: Path, config: Any, **extra: Any) -> Path:
         "git_revision": git_revision(),
         **extra,
     }
-    path = out / "config.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(info, indent=2, default=str))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(out / "config.json", info, indent=2, default=str)
 
 
 def build_models(
@@ -331,6 +328,11 @@ def train_policy(
     t_start = time.perf_counter()
     iteration = start
     log_path = out / "log.jsonl"
+    if rank0:  # rows a killed run wrote after its last checkpoint would come twice
+        remove_stale_temporaries(ckpt_path)
+        dropped = trim_jsonl(log_path, lambda row: int(row.get("iteration", 0)) <= start)
+        if dropped:
+            logger.info("dropped %d rows of %s past iteration %d", dropped, log_path, start)
     while iteration < cfg.iterations:
         t0 = time.perf_counter()
         rng = np.random.default_rng(_seed(cfg.seed, iteration, dist.rank))
@@ -567,5 +569,5 @@ def train_waypoints(config: WaypointTrainConfig) -> tuple[Path, dict[str, float]
         }
     )
     path = save_waypoint_predictor(out / "waypoints.pt", model, {"metrics": metrics})
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    atomic_write_json(out / "metrics.json", metrics, indent=2)
     return path, metrics

@@ -2,9 +2,9 @@
 
 Conventions (pinned by tests/test_waypoints.py):
 
-- Input: 12 depth views ``[batch, 12, H, W]`` in metres (0 = no return, values clipped to
-  ``[0, max_depth]`` = ``[0, 10]``), HFOV 90 deg; view ``k`` looks at ``heading + k * 30 deg``
-  (counter-clockwise), as everywhere in the project.
+- Input: 12 depth views ``[batch, 12, H, W]`` in metres (0 = no return, NaN and inf count as
+  no return too; values clipped to ``[0, max_depth]`` = ``[0, 10]``), HFOV 90 deg; view ``k``
+  looks at ``heading + k * 30 deg`` (counter-clockwise), as everywhere in the project.
 - Heatmap: ``[batch, 120, 12]``. Angle bin ``a`` is the direction ``heading + a * 3 deg``
   (counter-clockwise; bin ``a`` covers ``[a * 3 - 1.5, a * 3 + 1.5)`` deg), so view ``k`` is
   centred on angle bin ``10 * k``. Distance bin ``j`` is ``(j + 1) * 0.25`` m, 0.25 .. 3.0 m.
@@ -208,7 +208,8 @@ class WaypointPredictor(nn.Module):
         """Heatmap logits.
 
         Args:
-            depth: ``[batch, 12, H, W]`` metres (0 = no return); clipped to ``[0, max_depth]``.
+            depth: ``[batch, 12, H, W]`` metres (0 = no return; NaN and inf are read as no
+                return too); clipped to ``[0, max_depth]``.
 
         Returns:
             ``[batch, 120, 12]`` logits; ``sigmoid`` gives the heatmap.
@@ -225,7 +226,8 @@ class WaypointPredictor(nn.Module):
                 f"depth: expected H, W >= {min_size}, got {depth.shape[2]} x {depth.shape[3]}"
             )
         batch, n_views, h, w = depth.shape
-        d = depth.float().clamp(0.0, self.config.max_depth)
+        d = torch.nan_to_num(depth.float(), nan=0.0, posinf=0.0, neginf=0.0)
+        d = d.clamp(0.0, self.config.max_depth)
         x = torch.stack([d / self.config.max_depth, (d > 0).float()], dim=2)
         tokens = self.token(self.cnn(x.reshape(batch * n_views, 2, h, w)))
         tokens = tokens.reshape(batch, n_views, -1)
@@ -607,9 +609,15 @@ def load_waypoint_predictor(
 ) -> WaypointPredictor:
     """Load a `WaypointPredictor` saved by `save_waypoint_predictor` (eval mode).
 
-    Raises ValueError for another model's checkpoint (see `hnr_taichi.load_checkpoint`).
+    Raises ValueError (naming the file) for another model's checkpoint, a truncated or corrupted
+    file (see `hnr_taichi.load_checkpoint`) or weights that do not fit the saved config.
     """
     ckpt = load_checkpoint(path, expected_model=WAYPOINT_MODEL_NAME, map_location=map_location)
-    model = WaypointPredictor(WaypointPredictorConfig(**ckpt.config))
-    model.load_state_dict(ckpt.state["model"])
+    try:
+        model = WaypointPredictor(WaypointPredictorConfig(**ckpt.config))
+        model.load_state_dict(ckpt.state["model"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
+        raise ValueError(
+            f"checkpoint file {str(path)!r}: not a loadable waypoint predictor ({exc})"
+        ) from exc
     return model.eval()

@@ -39,6 +39,7 @@ import os
 import sys
 import tempfile
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -774,7 +775,10 @@ def _build(
         chunk = seeds[k * cfg.houses_per_shard : (k + 1) * cfg.houses_per_shard]
         path = directory / f"shard_{chunk[0]}_{chunk[-1]}.npz"
         paths.append(path)
-        if not path.exists():
+        problem = _shard_problem(path) if path.exists() else None
+        if problem is not None:
+            logger.warning("cached shard %s is unusable (%s); rendering it again", path, problem)
+        if not path.exists() or problem is not None:
             parts = []
             for seed in chunk:
                 rng = np.random.default_rng([int(seed), 7])
@@ -786,6 +790,23 @@ def _build(
         if progress is not None:
             progress(k + 1, n_shards)
     return paths
+
+
+_SHARD_MEMBERS = ("images.npy", "captions.npy", "kind.npy", "category.npy", "house.npy")
+
+
+def _shard_problem(path: Path) -> str | None:
+    """Why a cached shard cannot be read back (truncated, CRC mismatch, members missing), or
+    None. Checks every member's CRC-32, so a flipped bit anywhere is found."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            missing = [m for m in _SHARD_MEMBERS if m not in z.namelist()]
+            if missing:
+                return f"members {missing} are missing"
+            bad = z.testzip()
+    except Exception as exc:  # noqa: BLE001 - BadZipFile, OSError, zlib.error, EOFError, ...
+        return f"{type(exc).__name__}: {exc}"
+    return None if bad is None else f"member {bad} fails its CRC check"
 
 
 def build_dataset(

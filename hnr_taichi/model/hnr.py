@@ -416,5 +416,10 @@ class HNR(nn.Module):
                 f"checkpoint file {str(path)!r} has an invalid HNRConfig: {exc}"
             ) from exc
         model = cls(cfg)
-        model.load_state_dict(ckpt.state["model"])
+        try:
+            model.load_state_dict(ckpt.state["model"])
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ValueError(
+                f"checkpoint file {str(path)!r}: its weights do not fit its HNRConfig ({exc})"
+            ) from exc
         return model

@@ -83,10 +83,12 @@ def positive_int(name: str, value: object, *, maximum: int | None = None) -> int
     return v
 
 
-def nonnegative_int(name: str, value: object) -> int:
+def nonnegative_int(name: str, value: object, *, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name}: expected an int >= 0, got {type(value).__name__}")
     v = int(value)
     if v < 0:
         raise ValueError(f"{name}: expected an int >= 0, got {v}")
+    if maximum is not None and v > maximum:
+        raise ValueError(f"{name}: expected an int <= {maximum}, got {v}")
     return v

@@ -8,6 +8,8 @@ import torch
 
 from . import _checks
 
+MAX_RAYS = 2**31 - 2  # ray ranges are int32 offsets [n_rays + 1]
+
 
 class Composite(NamedTuple):
     """Result of :func:`composite`. All fields are differentiable w.r.t. sigmas and values.
@@ -26,6 +28,13 @@ class Composite(NamedTuple):
     transmittance: torch.Tensor
     opacity: torch.Tensor
     depth: torch.Tensor | None
+
+
+def _check_size(sigmas: torch.Tensor) -> None:
+    if sigmas.numel() > MAX_RAYS:
+        raise ValueError(
+            f"sigmas: expected at most {MAX_RAYS} samples (int32 offsets), got {sigmas.numel()}"
+        )
 
 
 def _broadcast(name: str, x: torch.Tensor, shape: tuple[int, ...], doc: str) -> torch.Tensor:
@@ -63,6 +72,7 @@ def composite(
     if ray_indices is None:
         sig = _checks.tensor("sigmas", sigmas, ndim=2, shape_doc="[n_rays, n_samples]")
         shape = tuple(sig.shape)
+        _check_size(sig)
         val = _checks.tensor("values", values, ndim=3, shape_doc="[n_rays, n_samples, c]")
         if tuple(val.shape[:2]) != shape:
             raise ValueError(
@@ -83,7 +93,7 @@ def composite(
         n_r, n_s = shape
         offsets = torch.arange(n_r + 1, dtype=torch.int32, device=sig.device) * n_s
         out = composite_packed(
-            sig.reshape(-1), val.reshape(n_r * n_s, -1), dl.reshape(-1), tt, offsets
+            sig.reshape(-1), val.reshape(n_r * n_s, val.shape[2]), dl.reshape(-1), tt, offsets
         )
         vals, w, trans, opacity, depth = out
         return Composite(
@@ -92,6 +102,7 @@ def composite(
 
     sig = _checks.tensor("sigmas", sigmas, ndim=1, shape_doc="[n_samples]")
     n = sig.shape[0]
+    _check_size(sig)
     val = _checks.tensor("values", values, ndim=2, shape_doc="[n_samples, c]")
     if val.shape[0] != n:
         raise ValueError(
@@ -105,7 +116,9 @@ def composite(
         raise TypeError(f"ray_indices: expected dtype int32 or int64, got {ri.dtype}")
     if ri.shape[0] != n:
         raise ValueError(f"ray_indices: expected shape [n_samples] = [{n}], got {tuple(ri.shape)}")
-    n_r = _checks.nonnegative_int("n_rays", n_rays) if n_rays is not None else None
+    n_r = (
+        _checks.nonnegative_int("n_rays", n_rays, maximum=MAX_RAYS) if n_rays is not None else None
+    )
     if n_r is None:
         raise ValueError(
             "n_rays: expected an int >= 0 with packed samples (ray_indices given), got None"

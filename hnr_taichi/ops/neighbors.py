@@ -15,6 +15,8 @@ logger = logging.getLogger(__name__)
 
 MAX_K = 64
 CHUNK = 8  # points per culling chunk
+# cells each way a query may visit: (2 * 32 + 1) ** 3 = 274,625 cells per query at most
+MAX_STENCIL_EXTENT = 32
 # |coordinate / cell_size| must stay well inside int64 hashing and float precision
 _MAX_CELL_COORD = 2.0**40
 
@@ -95,12 +97,19 @@ def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
     cell = _checks.positive_float("cell_size", cell_size)
     pts = points.detach().contiguous()
     n = pts.shape[0]
+    if cell >= _max_squarable(pts.dtype):
+        raise ValueError(
+            f"cell_size: expected a value < {_max_squarable(pts.dtype):.3g} for {pts.dtype} "
+            f"points, got {cell!r}"
+        )
     if n > 0:
-        extent = _checks.magnitude("points", pts) / cell
-        if extent >= _MAX_CELL_COORD:
+        m = _checks.magnitude("points", pts)
+        limit = max_coordinate(pts.dtype, cell)
+        if m >= limit:
             raise ValueError(
-                f"points: coordinates up to {extent * cell:.3g} are too large for cell_size "
-                f"{cell} (|coordinate / cell_size| must be < 2**40)"
+                f"points: coordinates up to {m:.3g} are too large for cell_size {cell} and "
+                f"{pts.dtype} (|coordinate| must be < {limit:.3g}: cell indices below 2**40, "
+                f"squared distances finite)"
             )
     if n == 0:
         return _empty_grid(pts, cell)
@@ -140,6 +149,34 @@ def _stencil_cpu(extent: int) -> torch.Tensor:
     return off[torch.argsort(key, stable=True)].to(torch.int32).contiguous()
 
 
+def _max_squarable(dtype: torch.dtype) -> float:
+    """Largest magnitude whose squared distances (sums of three squared differences of two
+    such coordinates) stay finite in ``dtype``."""
+    return math.sqrt(torch.finfo(dtype).max / 12.0)
+
+
+def max_coordinate(dtype: torch.dtype, cell_size: float) -> float:
+    """Largest ``|coordinate|`` (exclusive) a grid of ``cell_size`` over ``dtype`` points
+    handles: cell indices stay below 2**40 and squared distances stay finite."""
+    return min(_MAX_CELL_COORD * cell_size, _max_squarable(dtype))
+
+
+def _check_radius(radius: object, grid: HashGrid) -> float:
+    r = _checks.positive_float("radius", radius)
+    limit = _max_squarable(grid.points.dtype)
+    if r >= limit:
+        raise ValueError(
+            f"radius: expected a value < {limit:.3g} for {grid.points.dtype} points, got {r!r}"
+        )
+    if r / grid.cell_size > MAX_STENCIL_EXTENT:
+        raise ValueError(
+            f"radius: expected at most {MAX_STENCIL_EXTENT} cells of the grid's cell_size "
+            f"{grid.cell_size:.3g} (radius <= {MAX_STENCIL_EXTENT * grid.cell_size:.3g}), got "
+            f"{r!r}; build the grid with a cell size near the radius"
+        )
+    return r
+
+
 def stencil(grid: HashGrid, radius: float) -> torch.Tensor:
     """Offsets ``[n_cells, 3]`` int32 of the cells a query within ``radius`` must visit."""
     extent = max(1, math.ceil(radius / grid.cell_size))
@@ -166,8 +203,13 @@ def _check_grid(grid: object) -> HashGrid:
 def _check_queries(name: str, queries: object, grid: HashGrid) -> torch.Tensor:
     q = _checks.tensor(name, queries, ndim=2, last=3, shape_doc=f"[n_{name}, 3]")
     _checks.same_dtype(name, q, "the grid's points", grid.points)
-    if _checks.magnitude(name, q) / grid.cell_size >= _MAX_CELL_COORD:
-        raise ValueError(f"{name}: coordinates are too large for the grid's cell_size")
+    m = _checks.magnitude(name, q)
+    limit = max_coordinate(q.dtype, grid.cell_size)
+    if m >= limit:
+        raise ValueError(
+            f"{name}: coordinates up to {m:.3g} are too large for the grid's cell_size "
+            f"{grid.cell_size:.3g} (|coordinate| must be < {limit:.3g})"
+        )
     return q.detach().contiguous()
 
 
@@ -178,7 +220,8 @@ def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> 
         grid: from :func:`build_hash_grid`.
         queries: ``[n_queries, 3]``, same dtype and device as the grid's points.
         k: neighbours per query, 1 .. 64.
-        radius: search radius (inclusive: a point at exactly ``radius`` is a neighbour).
+        radius: search radius (inclusive: a point at exactly ``radius`` is a neighbour), at
+            most ``MAX_STENCIL_EXTENT`` (32) cells of the grid's cell size.
 
     Returns:
         :class:`Neighbors` (idx, dist, counts), exact: identical to brute force, sorted by
@@ -194,7 +237,7 @@ def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> 
 
     g = _check_grid(grid)
     kk = _checks.positive_int("k", k, maximum=MAX_K)
-    r = _checks.positive_float("radius", radius)
+    r = _check_radius(radius, g)
     q = _check_queries("queries", queries, g)
     n = q.shape[0]
     if n == 0 or g.n_points == 0:
@@ -229,7 +272,7 @@ def any_within(grid: HashGrid, queries: torch.Tensor, radius: float) -> torch.Te
     from ..kernels.neighbors import any_within as _any_within
 
     g = _check_grid(grid)
-    r = _checks.positive_float("radius", radius)
+    r = _check_radius(radius, g)
     q = _check_queries("queries", queries, g)
     if q.shape[0] == 0 or g.n_points == 0:
         return torch.zeros((q.shape[0],), dtype=torch.bool, device=q.device)

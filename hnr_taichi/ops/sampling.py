@@ -7,7 +7,9 @@ from typing import NamedTuple
 import torch
 
 from . import _checks
-from .neighbors import HashGrid, _check_grid, any_within
+from .neighbors import HashGrid, _check_grid, any_within, max_coordinate
+
+MAX_SAMPLES = 2**31 - 2  # samples are addressed by int32 offsets downstream (composite)
 
 
 class RaySamples(NamedTuple):
@@ -31,7 +33,18 @@ class RaySamples(NamedTuple):
 def sample_times(
     near: float, far: float, n_samples: int, *, dtype: torch.dtype, device: torch.device
 ) -> torch.Tensor:
-    """``[n_samples]`` bin centres ``near + (i + 0.5) * (far - near) / n_samples``."""
+    """``[n_samples]`` bin centres ``near + (i + 0.5) * (far - near) / n_samples``.
+
+    ``0 <= near < far`` finite, ``n_samples >= 1``, ``dtype`` float32 or float64.
+    """
+    near, far = _check_range(near, far)
+    n_samples = _checks.positive_int("n_samples", n_samples, maximum=MAX_SAMPLES)
+    if dtype not in _checks.FLOAT_DTYPES:
+        raise TypeError(f"dtype: expected torch.float32 or torch.float64, got {dtype!r}")
+    if far >= torch.finfo(dtype).max:
+        raise ValueError(
+            f"far: expected a value < {torch.finfo(dtype).max:.3g} for {dtype}, got {far!r}"
+        )
     step = (far - near) / n_samples
     i = torch.arange(n_samples, dtype=dtype, device=device)
     return near + (i + 0.5) * step
@@ -49,10 +62,20 @@ def _check_rays(origins: object, directions: object, grid: HashGrid):
         )
     _checks.same_dtype("origins", o, "the grid's points", grid.points)
     _checks.same_dtype("directions", d, "the grid's points", grid.points)
-    norm = d.detach().norm(dim=1, keepdim=True)
-    if d.shape[0] > 0 and not bool((norm > 0).all()):
+    d = d.detach()
+    if d.shape[0] == 0:
+        return o.detach(), d
+    scale = d.abs().amax(dim=1, keepdim=True)
+    if not bool((scale > 0).all()):
         raise ValueError("directions: expected non-zero vectors, got a zero-length direction")
-    return o.detach(), d.detach() / norm
+    unit = d / d.norm(dim=1, keepdim=True)
+    # the squared norm of 1e30 overflows (of 1e-30 underflows): normalise such rays after
+    # dividing by their largest component (the others keep the plain, reference formula)
+    extreme = (scale < 1e-15) | (scale > 1e15)
+    if bool(extreme.any()):
+        scaled = d / scale
+        unit = torch.where(extreme, scaled / scaled.norm(dim=1, keepdim=True), unit)
+    return o.detach(), unit
 
 
 def _check_range(near: object, far: object) -> tuple[float, float]:
@@ -101,10 +124,28 @@ def sample_rays(
     g = _check_grid(grid)
     o, d = _check_rays(origins, directions, g)
     lo, hi = _check_range(near, far)
-    n = _checks.positive_int("n_samples", n_samples)
+    n = _checks.positive_int("n_samples", n_samples, maximum=MAX_SAMPLES)
+    if o.shape[0] * n > MAX_SAMPLES:
+        raise ValueError(
+            f"n_samples: expected n_rays * n_samples <= {MAX_SAMPLES}, got {o.shape[0]} * {n}"
+        )
     r = _checks.positive_float("radius", radius)
     cap = None if max_per_ray is None else _checks.positive_int("max_per_ray", max_per_ray)
     n_rays = o.shape[0]
+    # every sample lies within |origin| + far of 0 (unit directions): check before sampling, so
+    # that the error names the argument and not the op's internal queries
+    limit = max_coordinate(o.dtype, g.cell_size)
+    reach = _checks.magnitude("origins", o)
+    if reach >= limit:
+        raise ValueError(
+            f"origins: coordinates up to {reach:.3g} are too large for the grid's cell_size "
+            f"{g.cell_size:.3g} (|coordinate| must be < {limit:.3g})"
+        )
+    if reach + hi >= limit:
+        raise ValueError(
+            f"far: samples up to |origin| + far = {reach + hi:.3g} from 0 are too far for the "
+            f"grid's cell_size {g.cell_size:.3g} (must be < {limit:.3g})"
+        )
     t = sample_times(lo, hi, n, dtype=o.dtype, device=o.device)
     positions = o[:, None, :] + t[None, :, None] * d[:, None, :]
     keep = any_within(g, positions.reshape(-1, 3), r).reshape(n_rays, n)

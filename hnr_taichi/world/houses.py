@@ -11,6 +11,7 @@ spec is rounded to millimetres.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -26,7 +27,7 @@ from scipy import ndimage
 from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
 from hnr_taichi.world.mesh import MeshData
 
-from ..files import atomic_write_bytes
+from ..files import atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "Door",
@@ -987,11 +988,53 @@ def default_cache_dir() -> Path:
 def cached_house(
     seed: int, n_rooms: int = 4, cache_dir: str | Path | None = None, catalog: Catalog | None = None
 ) -> tuple[Path, Path]:
-    """``(glb, json)`` paths of a generated house, generating and caching it on first use."""
+    """``(glb, json)`` paths of a generated house, generating and caching it on first use.
+
+    A cache entry is ``<stem>.glb``, ``<stem>.json`` and ``<stem>.sha256`` (the SHA-256 of the
+    other two, written last; every file is written atomically). An entry with a missing file,
+    a digest that does not match (a truncated or corrupted file) or a spec of another house is
+    rebuilt, with a warning, so a damaged cache never reaches the renderer.
+    """
     d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     stem = d / f"house_s{int(seed)}_r{int(n_rooms)}_v{SPEC_VERSION}"
-    glb, js = stem.with_suffix(".glb"), stem.with_suffix(".json")
-    if glb.is_file() and js.is_file():
-        return glb, js
+    glb, js, digests = (stem.with_suffix(s) for s in (".glb", ".json", ".sha256"))
+    if glb.exists() or js.exists() or digests.exists():
+        problem = _cache_problem(glb, js, digests, int(seed), int(n_rooms))
+        if problem is None:
+            return glb, js
+        logger.warning("house cache entry %s: %s; rebuilding it", stem, problem)
     spec = generate_house(seed, n_rooms, catalog)
-    return save_house(spec, stem, catalog)
+    glb, js = save_house(spec, stem, catalog)
+    atomic_write_json(digests, {"glb": _sha256(glb), "json": _sha256(js)}, indent=1)
+    return glb, js
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _cache_problem(glb: Path, js: Path, digests: Path, seed: int, n_rooms: int) -> str | None:
+    """Why a cached house cannot be used, or None when it is intact."""
+    for p in (glb, js, digests):
+        if not p.is_file():
+            return f"{p.name} is missing"
+    try:
+        expected = json.loads(digests.read_text())
+        if not isinstance(expected, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        return f"{digests.name} is unreadable ({exc})"
+    for key, p in (("glb", glb), ("json", js)):
+        if expected.get(key) != _sha256(p):
+            return f"{p.name} does not match its SHA-256 in {digests.name} (truncated or corrupted)"
+    try:
+        spec = json.loads(js.read_text())
+    except (UnicodeDecodeError, ValueError) as exc:
+        return f"{js.name} is not valid JSON ({exc})"
+    if (
+        not isinstance(spec, dict)
+        or spec.get("seed") != seed
+        or len(spec.get("rooms", ())) != n_rooms
+    ):
+        return f"{js.name} is not the spec of house seed {seed} with {n_rooms} rooms"
+    return None

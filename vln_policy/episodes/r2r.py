@@ -346,6 +346,8 @@ def _read_gzip_json(path: str | os.PathLike[str]) -> Any:
         raise EpisodeFileError(f"{p}: not UTF-8 JSON ({e})") from e
     except json.JSONDecodeError as e:
         raise EpisodeFileError(f"{p}: invalid JSON ({e})") from e
+    except RecursionError as e:
+        raise EpisodeFileError(f"{p}: JSON nested too deeply to read ({e})") from None
 
 
 def _write_gzip_json_atomic(path: str | os.PathLike[str], obj: Any) -> Path:
@@ -443,11 +445,12 @@ def episode_from_json(record: Mapping[str, Any], frame: Frame = "habitat") -> Ep
             reference_path=tuple(map(tuple, ref)),
             geodesic_distance=info.get("geodesic_distance"),
         )
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, OverflowError) as e:
         msg = str(e)
         if not msg.startswith(where):
             msg = f"{where}: {msg}"
-        raise type(e)(msg) from e
+        # OverflowError: a JSON integer too large for a float (10**400)
+        raise (ValueError if isinstance(e, OverflowError) else type(e))(msg) from e
 
 
 def episode_to_json(episode: Episode, frame: Frame = "world") -> dict[str, Any]:
@@ -599,7 +602,7 @@ def read_ground_truth(path: str | os.PathLike[str], frame: Frame | None = None) 
                 forward_steps=_require(rec, "forward_steps", where),
                 actions=tuple(_require(rec, "actions", where)),
             )
-        except (ValueError, TypeError) as e:
+        except (ValueError, TypeError, OverflowError) as e:  # Overflow: 10**400 as a float
             msg = str(e)
             raise EpisodeFileError(msg if msg.startswith(str(p)) else f"{where}: {msg}") from e
     logger.info("read ground truth of %d episodes from %s", len(records), p)
