@@ -76,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--episode-ids", nargs="+", default=None, help="only these episode ids")
     p.add_argument("--limit", type=int, default=None, help="only the first N episodes")
+    p.add_argument(
+        "--shard",
+        default=None,
+        metavar="I/N",
+        help="only episodes k with k %% N == I (after --limit): run N processes, then --merge",
+    )
     p.add_argument("--batch-size", type=int, default=4, help="episodes run in lock-step")
     p.add_argument(
         "--lookahead-ablation",
@@ -329,6 +335,10 @@ def _main(args) -> int:
         ]
     if args.limit is not None:
         episodes = episodes[: args.limit]
+    n_selected = len(episodes)
+    if args.shard is not None:
+        i, n = _parse_shard(args.shard)
+        episodes = episodes[i::n]
     gt_path = args.ground_truth
     if gt_path is None and args.episodes == DEFAULT_EPISODES:
         gt_path = DEFAULT_GROUND_TRUTH
@@ -354,6 +364,8 @@ def _main(args) -> int:
     report = {
         "episodes_file": str(args.episodes),
         "n_episodes": len(episodes),
+        "n_selected": n_selected,
+        "shard": args.shard,
         "limit": args.limit,
         "max_decisions": args.max_decisions,
         "notes": notes,
@@ -392,8 +404,47 @@ def _write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: i
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
 
 
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard: expected I/N with integers, got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard: expected I/N with 0 <= I < N, got {text!r}")
+    return i, n
+
+
+def _combine_shards(rows: list[dict[str, Any]], n_bootstrap: int) -> dict[str, Any]:
+    """One configuration's row from the rows of its shards (disjoint episodes)."""
+    results: list[vm.EpisodeMetrics | vm.EpisodeFailure] = []
+    episodes: list[dict[str, Any]] = []
+    decisions, seconds = 0, 0.0
+    for r in rows:
+        for e in r["episodes"]:
+            if "sr" in e:
+                results.append(
+                    vm.EpisodeMetrics(str(e["episode_id"]), *(e[k] for k in vm.METRIC_NAMES))
+                )
+        results.extend(
+            vm.EpisodeFailure(str(f["episode_id"]), f["reason"]) for f in r["summary"]["excluded"]
+        )
+        episodes.extend(r["episodes"])
+        decisions += int(r["n_decisions"])
+        seconds += float(r["seconds_per_step"]) * int(r["n_decisions"])
+    row = dict(rows[0])
+    row.update(
+        summary=vm.aggregate(results, n_bootstrap=n_bootstrap).as_dict(),
+        seconds_per_step=seconds / max(1, decisions),
+        n_decisions=decisions,
+        episodes=episodes,
+        n_shards=len(rows),
+    )
+    return row
+
+
 def _merge(args) -> int:
-    """``--merge``: one report from several runs' results.json (same episode file)."""
+    """``--merge``: one report from several runs' results.json (same episode file); rows of
+    the same configuration from ``--shard`` runs are combined into one."""
     rows: list[dict[str, Any]] = []
     sources, n_eps, notes, seconds = set(), set(), [], 0.0
     for d in args.merge:
@@ -402,11 +453,12 @@ def _merge(args) -> int:
             raise FileNotFoundError(f"--merge: expected {path} (a vln-eval output), not found")
         try:
             rep = json.loads(path.read_text())
-            rows.extend(rep["configurations"])
+            shard = rep.get("shard")
+            rows.extend(dict(r, _shard=shard) for r in rep["configurations"])
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise ValueError(f"--merge: {path} is not a vln-eval results.json ({exc})") from exc
         sources.add(rep.get("episodes_file"))
-        n_eps.add(rep.get("n_episodes"))
+        n_eps.add(rep.get("n_selected", rep.get("n_episodes")))
         notes.extend(rep.get("notes", []))
         seconds += float(rep.get("seconds", 0.0))
     if len(sources) > 1 or len(n_eps) > 1:
@@ -414,6 +466,12 @@ def _merge(args) -> int:
             f"--merge: the runs used different episode sets ({sorted(map(str, sources))}, "
             f"{sorted(map(str, n_eps))} episodes)"
         )
+    groups: dict[Any, list[dict[str, Any]]] = {}  # shards of one configuration go together
+    for k, r in enumerate(rows):
+        key = ("shard", r["name"]) if r.pop("_shard") is not None else ("run", k)
+        groups.setdefault(key, []).append(r)
+    rows = [g[0] if len(g) == 1 else _combine_shards(g, args.n_bootstrap) for g in groups.values()]
+    notes = list(dict.fromkeys(notes))
     report = {
         "episodes_file": next(iter(sources)),
         "n_episodes": next(iter(n_eps)),
