@@ -26,6 +26,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -599,7 +600,11 @@ def _save(
         return
     model.save(
         path,
-        extra={"pretrain_config": dataclasses.asdict(cfg), "clip": cfg.clip},
+        extra={
+            "pretrain_config": dataclasses.asdict(cfg),
+            "clip": cfg.clip,
+            "clip_sha256": clip_file_sha256(cfg.clip),
+        },
         optimizer=optimizer.state_dict(),
         step=step,
         world_size=world,
@@ -772,6 +777,21 @@ def pretrain(
         minutes=(time.monotonic() - start_time) / 60.0,
         stopped_by_budget=stopped_by_budget,
     )
+
+
+def clip_file_sha256(spec: str) -> str | None:
+    """SHA-256 of the CLIP checkpoint file a spec names (``"synthetic"`` or a path); None for
+    random weights or an open_clip tag. HNR predicts one CLIP's features: this ties the two."""
+    from hnr_taichi.clip.weights import synthetic_clip_path
+
+    path = synthetic_clip_path() if spec == "synthetic" else Path(spec)
+    if not path.is_file():
+        return None
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, **extra: Any) -> Path:
