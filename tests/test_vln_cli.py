@@ -179,7 +179,8 @@ def test_evaluate_reports_empty_instruction_and_merges_runs(setup, tmp_path, cap
 def test_evaluate_shards_merge_into_the_whole_run(setup, tmp_path):
     common = [*_common(setup), "--variants", "single_view", "--quiet", "--n-bootstrap", "50"]
     ids = ["--episode-ids", *setup["ids"], "broken"]
-    assert evaluate.main([*common, *ids, "--out", str(tmp_path / "whole")]) == 0
+    whole_argv = [*common, *ids, "--label", "whole run", "--out", str(tmp_path / "whole")]
+    assert evaluate.main(whole_argv) == 0
     for i in range(2):
         argv = [*common, *ids, "--shard", f"{i}/2", "--out", str(tmp_path / f"s{i}")]
         assert evaluate.main(argv) == 0
@@ -187,7 +188,7 @@ def test_evaluate_shards_merge_into_the_whole_run(setup, tmp_path):
     assert evaluate.main([*argv, "--n-bootstrap", "50"]) == 0
     whole = json.loads((tmp_path / "whole" / "results.json").read_text())["configurations"][0]
     (merged,) = json.loads((tmp_path / "m" / "results.json").read_text())["configurations"]
-    assert merged["n_shards"] == 2
+    assert merged["n_shards"] == 2 and whole["name"] == "whole run"
     a, b = whole["summary"], merged["summary"]
     assert (a["n_valid"], len(a["excluded"])) == (b["n_valid"], len(b["excluded"])) == (2, 1)
     for k, v in a["mean"].items():

@@ -93,6 +93,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also run the hard-target checkpoints assets/policy/policy_<variant>_hard.pt",
     )
+    p.add_argument(
+        "--label",
+        default=None,
+        help="row label of the (single) configuration, e.g. 'single-view, hard target'",
+    )
     p.add_argument("--n-bootstrap", type=int, default=1000, help="bootstrap resamples")
     p.add_argument(
         "--merge",
@@ -344,6 +349,10 @@ def _main(args) -> int:
         gt_path = DEFAULT_GROUND_TRUTH
     gts = read_ground_truth(gt_path) if gt_path is not None and gt_path.is_file() else None
     specs, notes = _specs(args)
+    if args.label is not None:
+        if len(specs) != 1:
+            raise ValueError(f"--label: expected one configuration to label, got {len(specs)}")
+        specs = [RunSpec(args.label, specs[0].variant, specs[0].policy, specs[0].candidate_only)]
     for n in notes:
         print(n)
     worlds: dict[str, Any] = {}
