@@ -470,10 +470,14 @@ def _merge(args) -> int:
         n_eps.add(rep.get("n_selected", rep.get("n_episodes")))
         notes.extend(rep.get("notes", []))
         seconds += float(rep.get("seconds", 0.0))
-    if len(sources) > 1 or len(n_eps) > 1:
+    if len(sources) > 1:
         raise ValueError(
-            f"--merge: the runs used different episode sets ({sorted(map(str, sources))}, "
-            f"{sorted(map(str, n_eps))} episodes)"
+            f"--merge: the runs used different episode files {sorted(map(str, sources))}"
+        )
+    if len(n_eps) > 1:  # e.g. an ablation on the first N episodes: paired on the common ones
+        notes.append(
+            f"the runs selected different numbers of episodes ({sorted(n_eps)}): each row's n "
+            "says how many it ran; paired differences use the episodes both rows ran"
         )
     groups: dict[Any, list[dict[str, Any]]] = {}  # shards of one configuration go together
     for k, r in enumerate(rows):
@@ -483,7 +487,7 @@ def _merge(args) -> int:
     notes = list(dict.fromkeys(notes))
     report = {
         "episodes_file": next(iter(sources)),
-        "n_episodes": next(iter(n_eps)),
+        "n_episodes": max(n_eps),
         "merged_from": [str(d) for d in args.merge],
         "notes": notes,
         "configurations": rows,
