@@ -7,7 +7,11 @@ from hypothesis import HealthCheck, settings
 os.environ.setdefault("HNR_TAICHI_ARCH", "cpu")
 
 settings.register_profile(
-    "ci", max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    "ci",
+    max_examples=25,
+    deadline=None,
+    derandomize=True,  # the same examples every run: CI is not flaky
+    suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 

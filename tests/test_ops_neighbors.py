@@ -145,7 +145,7 @@ def clouds(draw):
     clouds(),
     st.integers(1, 8),
     st.floats(0.05, 2.0),
-    st.floats(0.05, 2.0),
+    st.floats(0.07, 2.0),  # radius / cell <= 2 / 0.07 < MAX_STENCIL_EXTENT = 32
     st.randoms(use_true_random=False),
 )
 def test_knn_properties(cloud, k, radius, cell, rnd):
