@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import glob
+import hashlib
 import json
 import os
 import tempfile
@@ -120,6 +121,15 @@ def trim_jsonl(path: str | os.PathLike[str], keep: Callable[[dict[str, Any]], bo
     if dropped:
         atomic_write_bytes(target, *kept)
     return dropped
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _fsync_directory(directory: Path) -> None:

@@ -26,7 +26,6 @@ Example:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -46,7 +45,7 @@ from torch import nn
 from . import geometry
 from .checkpoint import git_revision, load_checkpoint, read_versions
 from .feature_cloud import FeatureCloud, RGBPointCloud, lift_features
-from .files import atomic_write_bytes, remove_stale_temporaries, trim_jsonl
+from .files import atomic_write_bytes, file_sha256, remove_stale_temporaries, trim_jsonl
 from .model import HNR, HNRConfig
 
 __all__ = [
@@ -785,13 +784,7 @@ def clip_file_sha256(spec: str) -> str | None:
     from hnr_taichi.clip.weights import synthetic_clip_path
 
     path = synthetic_clip_path() if spec == "synthetic" else Path(spec)
-    if not path.is_file():
-        return None
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return file_sha256(path) if path.is_file() else None
 
 
 def export_model(checkpoint: str | os.PathLike, out: str | os.PathLike, **extra: Any) -> Path:

@@ -21,6 +21,7 @@ import open3d as o3d
 import trimesh
 
 from hnr_taichi import geometry
+from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.world import World
 
 
@@ -103,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    atomic_write_bytes(args.out, ("\n".join(json.dumps(r) for r in rows) + "\n").encode())
     for r in rows:
         print(
             f"{r['op']:<24} median {r['median_ms']:7.2f} ms  (min {r['min_ms']:.2f}, "

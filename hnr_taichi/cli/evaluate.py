@@ -43,6 +43,7 @@ import torch.nn.functional as F
 
 from hnr_taichi import geometry
 from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions
+from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.model import HNR, HNRConfig
 
 __all__ = ["BIN_EDGES", "BIN_NAMES", "EvalConfig", "adapt_k", "evaluate", "main", "plot_png"]
@@ -507,7 +508,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     result = evaluate(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
+    atomic_write_bytes(out / "eval.json", (json.dumps(result, indent=1) + "\n").encode())
     plot_png(result, out / "eval.png")
     print(_table(result))
     print(f"hnr-eval: wrote {out / 'eval.json'} and {out / 'eval.png'}")

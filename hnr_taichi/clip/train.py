@@ -37,7 +37,6 @@ import logging
 import math
 import os
 import sys
-import tempfile
 import time
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
@@ -55,6 +54,7 @@ from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions, 
 from hnr_taichi.clip.configs import build_clip_model, synthetic_clip_config
 from hnr_taichi.clip.encoder import ClipEncoder, bf16_supported
 from hnr_taichi.clip.weights import load_clip, save_clip, synthetic_clip_path
+from hnr_taichi.files import atomic_open, atomic_write_bytes
 
 __all__ = [
     "OBJECT_TEMPLATES",
@@ -677,17 +677,8 @@ def write_shard(path: str | os.PathLike, shard: SampleShard) -> Path:
     if shard.boxes is not None:
         arrays["boxes"] = shard.boxes
         arrays["view_index"] = shard.view_index  # type: ignore[assignment]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz.tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600
-        with os.fdopen(fd, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as handle:
+        np.savez_compressed(handle, **arrays)
     return path
 
 
@@ -832,16 +823,7 @@ def load_samples(paths: Sequence[str | os.PathLike]) -> SampleShard:
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 # ----------------------------------------------------------------------------- model

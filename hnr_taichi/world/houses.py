@@ -11,7 +11,6 @@ spec is rounded to millimetres.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -27,7 +26,7 @@ from scipy import ndimage
 from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
 from hnr_taichi.world.mesh import MeshData
 
-from ..files import atomic_write_bytes, atomic_write_json
+from ..files import atomic_write_bytes, atomic_write_json, file_sha256
 
 __all__ = [
     "Door",
@@ -1005,12 +1004,8 @@ def cached_house(
         logger.warning("house cache entry %s: %s; rebuilding it", stem, problem)
     spec = generate_house(seed, n_rooms, catalog)
     glb, js = save_house(spec, stem, catalog)
-    atomic_write_json(digests, {"glb": _sha256(glb), "json": _sha256(js)}, indent=1)
+    atomic_write_json(digests, {"glb": file_sha256(glb), "json": file_sha256(js)}, indent=1)
     return glb, js
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _cache_problem(glb: Path, js: Path, digests: Path, seed: int, n_rooms: int) -> str | None:
@@ -1025,7 +1020,7 @@ def _cache_problem(glb: Path, js: Path, digests: Path, seed: int, n_rooms: int) 
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         return f"{digests.name} is unreadable ({exc})"
     for key, p in (("glb", glb), ("json", js)):
-        if expected.get(key) != _sha256(p):
+        if expected.get(key) != file_sha256(p):
             return f"{p.name} does not match its SHA-256 in {digests.name} (truncated or corrupted)"
     try:
         spec = json.loads(js.read_text())

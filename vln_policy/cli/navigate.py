@@ -16,7 +16,6 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hnr_taichi.files import atomic_write_json
 from vln_policy.agent import VARIANTS, EpisodeResult
 from vln_policy.cli.common import (
     DEFAULT_EPISODES,
@@ -280,7 +280,7 @@ def _run(args, t_start: float) -> int:
         "map_png": str(map_png),
         "cloud_png": str(cloud_png) if cloud_png else None,
     }
-    (args.out / f"navigate_{episode.episode_id}.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(args.out / f"navigate_{episode.episode_id}.json", summary, indent=2)
     print(
         f"{len(result.steps)} decisions, {result.n_actions} actions, "
         f"{result.seconds_per_step:.2f} s per step; loading {t_load:.1f} s, total {wall:.1f} s"

@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.world import World, generate_house
 from vln_policy.episodes.generator import GeneratorConfig, generate_split, house_name
 from vln_policy.episodes.r2r import write_episodes, write_ground_truth
@@ -141,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             spec = generate_house(s, dcfg.n_rooms)
             name = house_name(s, dcfg.n_rooms)
             houses_dir.mkdir(parents=True, exist_ok=True)
-            (houses_dir / f"{name}.json").write_text(spec.to_json())
+            atomic_write_bytes(houses_dir / f"{name}.json", spec.to_json().encode())
             worlds.append(World.from_spec(spec, name=name))
 
         def progress(name: str, n: int, split: str = split) -> None:
@@ -168,7 +169,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "versions": _versions(),
             "git_revision": _git_revision(),
         }
-        (out / f"{split}_manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        atomic_write_bytes(
+            out / f"{split}_manifest.json", (json.dumps(manifest, indent=1) + "\n").encode()
+        )
         print(f"[{split}] {json.dumps(stats)}")
     return 0
 
