@@ -31,18 +31,24 @@ def _compare(out, ref, atol):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=atol, msg=name)
 
 
-@pytest.mark.parametrize("c", [1, 3, 16, 40])
-def test_forward_backward_match_reference(c):
-    sig, val, delta, ri, n_rays, t = _packed(50, 40, c, empty_every=7)
-    out = ht.composite(sig, val, delta, ri, n_rays, t=t)
-    ref = reference.composite(sig, val, delta, ri, n_rays, t=t)
+def _check_against_reference(sig, val, values, delta, ri, n_rays, t, seed):
+    """Forward and backward (random upstream gradients) of ``composite`` on ``values`` (a
+    view of the leaf ``val``) against the reference on a contiguous copy."""
+    out = ht.composite(sig, values, delta, ri, n_rays, t=t)
+    ref = reference.composite(sig, values.contiguous(), delta, ri, n_rays, t=t)
     _compare(out, ref, 1e-12)
-    g = torch.Generator().manual_seed(9)
+    g = torch.Generator().manual_seed(seed)
     ups = [torch.randn(x.shape, generator=g, dtype=x.dtype) for x in out]
     ga = torch.autograd.grad(out, (sig, val), ups)
     gb = torch.autograd.grad(ref, (sig, val), ups)
     for a, b in zip(ga, gb, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("c", [1, 3, 16, 40])
+def test_forward_backward_match_reference(c):
+    sig, val, delta, ri, n_rays, t = _packed(50, 40, c, empty_every=7)
+    _check_against_reference(sig, val, val, delta, ri, n_rays, t, seed=9)
 
 
 def test_float32_close_to_float64_reference():
@@ -156,12 +162,4 @@ def test_wide_strided_values_match_reference():
     sig, val, delta, ri, n_rays, t = _packed(30, 20, 65, seed=7, empty_every=5)
     sliced = val[:, :64]
     assert not sliced.is_contiguous()
-    out = ht.composite(sig, sliced, delta, ri, n_rays, t=t)
-    ref = reference.composite(sig, sliced.contiguous(), delta, ri, n_rays, t=t)
-    _compare(out, ref, 1e-12)
-    g = torch.Generator().manual_seed(2)
-    ups = [torch.randn(x.shape, generator=g, dtype=x.dtype) for x in out]
-    ga = torch.autograd.grad(out, (sig, val), ups)
-    gb = torch.autograd.grad(ref, (sig, val), ups)
-    for a, b in zip(ga, gb, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
+    _check_against_reference(sig, val, sliced, delta, ri, n_rays, t, seed=2)
