@@ -397,6 +397,50 @@ class RGBPointCloud:
             torch.from_numpy(np.asarray(total.colors, np.float32).copy()),
         )
 
+    @classmethod
+    def from_views(
+        cls,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        poses: Any,
+        stride: int = 1,
+        hfov_deg: float = geometry.HFOV_DEG,
+    ) -> RGBPointCloud:
+        """Lift every ``stride``-th pixel (rows and columns) of RGB-D views with a return.
+
+        HNR's pre-training lifts its 224 x 224 panoramas with stride 8 (28 x 28 points per
+        view); navigation lifts the agent's panoramas with the stride that gives the same
+        count. Unlike :meth:`from_rgbd` (open3d, voxel averages) the points are the pixels'
+        own, so the density per view does not depend on the distance to the surface.
+
+        Args:
+            rgb: ``[n_views, H, W, 3]`` uint8.
+            depth: ``[n_views, H, W]`` z-depth metres (0, NaN or inf = no return: skipped).
+            poses: ``[n_views, 4, 4]`` camera-to-world.
+            stride: pixel stride, an int >= 1.
+        """
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride: expected an int >= 1, got {stride!r}")
+        rgb = np.asarray(rgb)
+        depth = np.asarray(depth, np.float32)
+        if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(
+                f"rgb: expected uint8 [n_views, H, W, 3], got {rgb.dtype} {list(rgb.shape)}"
+            )
+        if depth.shape != rgb.shape[:3]:
+            raise ValueError(
+                f"depth: expected shape {list(rgb.shape[:3])}, got {list(depth.shape)}"
+            )
+        d = np.ascontiguousarray(depth[:, ::stride, ::stride])
+        c = np.ascontiguousarray(rgb[:, ::stride, ::stride])
+        m = torch.as_tensor(poses)
+        pts, valid = geometry.lift_depth(torch.from_numpy(d), m.reshape(-1, 4, 4), hfov_deg)
+        col = torch.from_numpy(c).float() / 255.0
+        keep = valid.reshape(-1)
+        return cls(
+            pts.reshape(-1, 3)[keep].float().contiguous(), col.reshape(-1, 3)[keep].contiguous()
+        )
+
     def append(self, other: RGBPointCloud, voxel_size: float | None = None) -> RGBPointCloud:
         """Add another cloud in place (optionally re-down-sampling); returns self."""
         self.positions = torch.cat([self.positions, other.positions])

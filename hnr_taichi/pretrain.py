@@ -297,9 +297,8 @@ class HouseViews:
             depth = geometry.downsize_depth(depth, g, g)
         cloud = lift_features(feats.grid, depth, poses, step=0)
         cloud.features = cloud.features.to(torch.float16)
-        s = cfg.rgb_stride
-        rgb_pos, rgb_col = _lift_rgb(pano.rgb[:, ::s, ::s], pano.depth[:, ::s, ::s], poses)
-        obs = _NodeObservation(cloud, feats.embedding, rgb_pos, rgb_col)
+        lifted = RGBPointCloud.from_views(pano.rgb, pano.depth, poses, stride=cfg.rgb_stride)
+        obs = _NodeObservation(cloud, feats.embedding, lifted.positions, lifted.colours)
         self._cache[node] = obs
         return obs
 
@@ -318,16 +317,6 @@ class HouseViews:
             torch.cat([o.rgb_positions for o in obs]), torch.cat([o.rgb_colours for o in obs])
         )
         return cloud, rgb
-
-
-def _lift_rgb(
-    rgb: np.ndarray, depth: np.ndarray, poses: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Lift strided RGB-D views to points ``[n, 3]`` and colours ``[n, 3]`` (valid pixels)."""
-    pts, valid = geometry.lift_depth(torch.from_numpy(np.ascontiguousarray(depth)), poses, 90.0)
-    col = torch.from_numpy(np.ascontiguousarray(rgb)).float() / 255.0
-    mask = valid.reshape(-1)
-    return pts.reshape(-1, 3)[mask].float().contiguous(), col.reshape(-1, 3)[mask].contiguous()
 
 
 # ----------------------------------------------------------------------------- episodes

@@ -125,6 +125,26 @@ def test_pca_colours_and_open3d_export(pano):
     )
 
 
+def test_rgb_point_cloud_from_views_lifts_strided_pixels(pano):
+    start, res = pano
+    poses = geometry.panorama_poses(start, 0.25)[:3]
+    rgb, depth = res.rgb[:3].copy(), res.depth[:3].copy()
+    depth[0, :4, :4] = np.nan  # no return: skipped like 0
+    stride = 4
+    pc = RGBPointCloud.from_views(rgb, depth, poses, stride=stride)
+    d = torch.from_numpy(np.ascontiguousarray(depth[:, ::stride, ::stride]))
+    pts, valid = geometry.lift_depth(d, poses)
+    assert len(pc) == int(valid.sum()) > 0
+    np.testing.assert_allclose(pc.positions.numpy(), pts[valid].numpy(), atol=1e-5)
+    col = rgb[:, ::stride, ::stride][valid.numpy()] / 255.0
+    np.testing.assert_allclose(pc.colours.numpy(), col, atol=1e-6)
+    assert torch.isfinite(pc.positions).all()
+    with pytest.raises(ValueError, match="stride"):
+        RGBPointCloud.from_views(rgb, depth, poses, stride=0)
+    with pytest.raises(ValueError, match="depth"):
+        RGBPointCloud.from_views(rgb, depth[:, :-1], poses)
+
+
 def test_rgb_point_cloud_matches_lifting(pano):
     start, res = pano
     poses = geometry.panorama_poses(start, 0.25)

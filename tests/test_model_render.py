@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from hnr_taichi import geometry
 from hnr_taichi.clip import bf16_supported
 from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud
 from hnr_taichi.model import HNR, HNRConfig, candidate_poses, random_feature_cloud
@@ -59,6 +60,27 @@ def test_paper_config_shapes_on_tiny_inputs():
     assert pano.candidate.shape == (1, 512) and pano.depth.shape == (1, 12, 7, 7)
     n_mlp = sum(p.numel() for p in model.feature_mlp.parameters())
     assert n_mlp == (2048 * 512 + 512) + 2 * 512 + 8 * (512 * 512 + 512) + (512 * 513 + 513)
+
+
+def test_panorama_depth_from_the_rgbd_branch(model, cloud):
+    """render_panoramas(depth_resolution=r) is render_rgbd of the 12 views of each candidate
+    (one call for all candidates); without it the depth is the feature branch's 7 x 7."""
+    g = torch.Generator().manual_seed(3)
+    rgb_cloud = RGBPointCloud(cloud.positions.clone(), torch.rand(len(cloud), 3, generator=g))
+    heads = [0.3, -1.0]
+    with torch.no_grad():
+        plain = model.render_panoramas(cloud, CANDS, heads)
+        pano = model.render_panoramas(cloud, CANDS, heads, depth_resolution=6, rgb_cloud=rgb_cloud)
+        poses = geometry.panorama_poses(
+            torch.tensor(CANDS, dtype=torch.float64), torch.tensor(heads)
+        )
+        ref = model.render_rgbd(cloud, rgb_cloud, poses.reshape(-1, 4, 4), resolution=6)
+    assert plain.depth.shape == (2, 12, 7, 7) and pano.depth.shape == (2, 12, 6, 6)
+    torch.testing.assert_close(pano.depth, ref.depth.reshape(2, 12, 6, 6))
+    torch.testing.assert_close(pano.views, plain.views)
+    assert (pano.depth > 0).any() and torch.isfinite(pano.depth).all()
+    with pytest.raises(ValueError, match="depth_resolution"):
+        model.render_panoramas(cloud, CANDS, heads, depth_resolution=0)
 
 
 def _rotated(cloud: FeatureCloud, poses: torch.Tensor, phi: float):

@@ -28,6 +28,7 @@ from vln_policy.env import EnvConfig, VLNEnv
 from vln_policy.episodes.r2r import Episode, Goal
 from vln_policy.graph import NodeKind
 from vln_policy.model import PolicyConfig, PolicyModel
+from vln_policy.waypoints import WaypointPredictor, WaypointPredictorConfig
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 HOUSE = "house_s0_r3"
@@ -187,6 +188,64 @@ def test_hnr_lookahead_runs(world, clip):
     res = agent.run([VLNEnv(world, ep, ENV)])[0]
     assert isinstance(res.metrics, vm.EpisodeMetrics)
     assert res.cloud is not None and len(res.cloud) > 0
+
+
+class _RecordingPredictor(WaypointPredictor):
+    """A random tiny predictor that records the depth maps it is given."""
+
+    def __init__(self) -> None:
+        torch.manual_seed(0)
+        super().__init__(WaypointPredictorConfig(hidden_size=16, n_layers=1, n_heads=2))
+        self.seen: list[tuple[int, ...]] = []
+
+    def predict(self, depth, **kw):
+        self.seen.append(tuple(depth.shape))
+        return super().predict(depth, **kw)
+
+
+def test_hnr_lookahead_waypoints_on_rgbd_depth(world, clip, episode):
+    """With the predictor, the HNR variant's lookahead waypoints come from the RGB-D branch's
+    depth of the predicted views (``lookahead_depth_resolution``), upsampled to
+    ``waypoint_depth_size``, rendered with the RGB points of the observed views."""
+    from hnr_taichi.model import HNR, HNRConfig
+
+    torch.manual_seed(0)
+    hnr = HNR(HNRConfig.small(n_samples=16, mlp_layers=1, view_layers=1)).eval()
+    wp = _RecordingPredictor()
+    calls = []
+    real = hnr.render_panoramas
+
+    def spy(*a, **kw):
+        calls.append(kw)
+        return real(*a, **kw)
+
+    hnr.render_panoramas = spy
+    models = NavigationModels(clip, tiny_policy(clip), wp, hnr)
+    cfg = AgentConfig(
+        variant="hnr_lookahead",
+        waypoint_source="predictor",
+        waypoint_threshold=0.0,  # the random predictor's heatmap is ~0.01 everywhere
+        lookahead_threshold=0.0,
+        max_decisions=1,
+        lookahead_depth_resolution=5,
+        waypoint_depth_size=32,
+    )
+    res = LookaheadAgent(models, cfg).run([VLNEnv(world, episode, ENV)])[0]
+    assert isinstance(res.metrics, vm.EpisodeMetrics)
+    assert wp.seen[0] == (1, 12, 56, 56)  # the observed panorama
+    n_cand = len(res.steps[0].candidates)
+    assert n_cand >= 1 and wp.seen[1] == (n_cand, 12, 32, 32)  # the predicted panoramas
+    assert calls[0]["depth_resolution"] == 5
+    rgb = calls[0]["rgb_cloud"]
+    assert rgb is not None and 0 < len(rgb) <= 12 * 28 * 28
+    assert len(res.steps[0].lookahead) > 0
+
+
+def test_agent_waypoint_depth_size_error_says_why():
+    with pytest.raises(ValueError, match="waypoint_depth_size.*16 x 16"):
+        AgentConfig(waypoint_depth_size=16)
+    with pytest.raises(ValueError, match="lookahead_depth_resolution"):
+        AgentConfig(lookahead_depth_resolution=0)
 
 
 def test_free_distances_open_and_blocked(world):

@@ -194,3 +194,23 @@ def test_evaluate_shards_merge_into_the_whole_run(setup, tmp_path):
     for k, v in a["mean"].items():
         assert b["mean"][k] == pytest.approx(v, abs=1e-12)
     assert evaluate.main([*common, "--shard", "2/2", "--out", str(tmp_path / "bad")]) == 2
+
+
+def test_policy_with_retired_or_unknown_agent_setting(setup, tmp_path):
+    """A retired setting in an older checkpoint is dropped with a note; an unknown one is an
+    error naming the file and the setting."""
+    from vln_policy.cli.common import load_setup
+
+    r = setup["root"]
+    clip = ClipEncoder(random_clip(tiny_clip_config(), seed=0))
+    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
+    old = tmp_path / "old.pt"
+    meta = {"agent": {**agent, "lookahead_depth_size": 16}, "clip": str(r / "clip.pt")}
+    save_policy(old, tiny_policy(clip), meta)
+    loaded = load_setup("single_view", old, None, None, None, waypoint_source="occupancy")
+    assert any("ignoring lookahead_depth_size=16" in n for n in loaded.notes)
+    assert loaded.config.waypoint_depth_size == AgentConfig().waypoint_depth_size
+    bad = tmp_path / "bad.pt"
+    save_policy(bad, tiny_policy(clip), {**meta, "agent": {**agent, "warp_drive": 1}})
+    with pytest.raises(ValueError, match=r"bad\.pt.*warp_drive"):
+        load_setup("single_view", bad, None, None, None, waypoint_source="occupancy")

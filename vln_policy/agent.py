@@ -4,7 +4,8 @@ One *decision* (a "navigation step") of `LookaheadAgent`:
 
 1. the 12-view RGB-D panorama at the agent's pose -> CLIP view embeddings ``[12, D]`` and grid
    features ``[12, 7, 7, D]`` (lifted with depth into the episode's `FeatureCloud` when the
-   HNR variant needs it);
+   HNR variant needs it, and the views' pixels into its `RGBPointCloud` for HNR's RGB-D
+   branch, which renders the depth of the predicted panoramas for their lookahead nodes);
 2. the waypoint predictor on the panorama's depth -> at most ``max_candidates`` candidates
    (angle, distance); candidates off the navigable floor are dropped (the controller could not
    reach them);
@@ -46,7 +47,7 @@ import torch
 import torch.nn.functional as F
 
 from hnr_taichi import geometry
-from hnr_taichi.feature_cloud import FeatureCloud
+from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud
 from hnr_taichi.world import Action, World
 from vln_policy import metrics as vm
 from vln_policy.env import VLNEnv
@@ -112,7 +113,9 @@ class AgentConfig:
     branch_max: bool = True  # path-branch max over candidate + lookahead (False: candidates only)
     target: str = "soft"  # training target: "soft" (path-branch CE) or "hard" (nearest unvisited)
     stop_distance: float = 1.5  # the teacher stops within this geodesic distance of the goal (m)
-    lookahead_depth_size: int = 16  # HNR's 7 x 7 depth is upsampled to this for waypoints
+    lookahead_depth_resolution: int = 12  # side of HNR's RGB-D depth per predicted view
+    waypoint_depth_size: int = 64  # rendered depth is upsampled (bilinear) to this side
+    rgb_points_per_side: int = 28  # observed views lifted to about this many RGB points a side
     gt_resolution: int = 112  # side of the real views rendered at candidates (gt_lookahead)
     hnr_samples: int | None = None  # override HNR's samples per ray at inference (None: keep)
     no_stop_decisions: int = 1  # STOP is masked for this many first decisions (start != goal)
@@ -138,10 +141,20 @@ class AgentConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
-        if self.lookahead_depth_size < 16:
-            raise ValueError(
-                f"lookahead_depth_size: expected an int >= 16, got {self.lookahead_depth_size!r}"
-            )
+        for name, least in (
+            ("lookahead_depth_resolution", 1),
+            ("waypoint_depth_size", 32),
+            ("rgb_points_per_side", 1),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                why = (
+                    " (the shipped predictor, trained on 112 x 112 depth, finds no waypoint in a"
+                    " 16 x 16 map)"
+                    if name == "waypoint_depth_size"
+                    else ""
+                )
+                raise ValueError(f"{name}: expected an int >= {least}, got {v!r}{why}")
         for name in ("waypoint_threshold", "lookahead_threshold", "stop_distance"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -295,6 +308,7 @@ class _Episode:
     goal_field: np.ndarray
     cloud: FeatureCloud | None
     start_time: float
+    rgb_cloud: RGBPointCloud | None = None  # observed RGB points (HNR's RGB-D branch)
     steps: list[StepRecord] = field(default_factory=list)
     done: bool = False
     target_node: int | None = None
@@ -366,9 +380,17 @@ class LookaheadAgent:
                 last["positions"] = positions.detach().cpu().numpy()
                 last["headings"] = headings.detach().cpu().numpy()
                 with torch.no_grad():
-                    out = hnr.render_panoramas(prepared, positions, headings)
-                s = cfg.lookahead_depth_size
-                depth = F.interpolate(out.depth.float(), size=(s, s), mode="nearest")
+                    out = hnr.render_panoramas(
+                        prepared,
+                        positions,
+                        headings,
+                        depth_resolution=cfg.lookahead_depth_resolution,
+                        rgb_cloud=ep.rgb_cloud,
+                    )
+                s = cfg.waypoint_depth_size
+                depth = F.interpolate(
+                    out.depth.float(), size=(s, s), mode="bilinear", align_corners=False
+                )
                 return RenderedPanoramas(out.views.float(), depth)
 
             return HNRLookaheadRepresentation(
@@ -454,7 +476,17 @@ class LookaheadAgent:
             env.reset()
             field_ = env.world.occupancy.distance_field(env.episode.goal_position)
             cloud = FeatureCloud.empty(dim) if need_cloud else None
-            episodes.append(_Episode(env, k, TopologicalMap(), field_, cloud, time.perf_counter()))
+            episodes.append(
+                _Episode(
+                    env,
+                    k,
+                    TopologicalMap(),
+                    field_,
+                    cloud,
+                    time.perf_counter(),
+                    rgb_cloud=RGBPointCloud.empty() if cfg.variant == "hnr_lookahead" else None,
+                )
+            )
 
         grad = torch.enable_grad() if train else torch.no_grad()
         loss_sum = torch.zeros((), device=device)
@@ -551,6 +583,11 @@ class LookaheadAgent:
                     torch.as_tensor(positions[j])[None], torch.tensor([headings[j]])
                 )[0]
                 ep.cloud.add_views(grid[j], torch.from_numpy(obs[j].depth), poses, step=decision)
+                if ep.rgb_cloud is not None:
+                    stride = max(1, obs[j].depth.shape[-1] // cfg.rgb_points_per_side)
+                    ep.rgb_cloud.append(
+                        RGBPointCloud.from_views(obs[j].rgb, obs[j].depth, poses, stride=stride)
+                    )
             keep = wps[j].mask[0]
             a = wps[j].angles[0][keep].float()
             r = wps[j].distances[0][keep].float()

@@ -64,7 +64,9 @@ class PanoramaRender(NamedTuple):
 
     Fields: ``views [n_cand, 12, D]`` (view features), ``encoded [n_cand, 12, D]``
     (panorama-encoder outputs ``V_tilde``), ``candidate [n_cand, D]`` (their mean: the
-    candidate node embedding), ``regions [n_cand, 12, H, W, D]``, ``depth [n_cand, 12, H, W]``.
+    candidate node embedding), ``regions [n_cand, 12, H, W, D]``, ``depth [n_cand, 12, h, w]``
+    (the feature branch's region depth, ``h, w = H, W``, or the RGB-D branch's
+    ``depth_resolution`` image when asked for).
     """
 
     views: torch.Tensor
@@ -314,12 +316,22 @@ class HNR(nn.Module):
         positions: Any,
         headings: Any,
         grid: HashGrid | None = None,
+        *,
+        depth_resolution: int | None = None,
+        rgb_cloud: RGBPointCloud | PreparedRGBCloud | None = None,
     ) -> PanoramaRender:
         """Predict the 12-view panoramas at ``n_cand`` candidate locations in one batch.
 
         Args:
             positions: ``[n_cand, 3]`` floor points (cameras sit ``CAMERA_HEIGHT`` above).
             headings: ``[n_cand]`` heading of view 0 of each panorama (radians).
+            depth_resolution: None (default): ``depth`` is the feature branch's ``H x W``
+                region depth (density of MLP_feature, which no loss supervises). An int: the
+                12 views' depth images of this side from the RGB-D branch (:meth:`render_rgbd`,
+                MLP_rgbd, trained with the depth L1), all candidates in one call: the paper's
+                depth for the waypoint predictor in navigation.
+            rgb_cloud: the observed RGB points for the RGB-D branch (as in pre-training;
+                None renders from the features alone, which pre-training never did).
         """
         cfg = self.cfg
         p = torch.as_tensor(positions, dtype=torch.float64)
@@ -328,18 +340,32 @@ class HNR(nn.Module):
         h = torch.as_tensor(headings, dtype=torch.float64).reshape(-1)
         if h.shape[0] != p.shape[0]:
             raise ValueError(f"headings: expected shape [{p.shape[0]}], got {tuple(h.shape)}")
+        r = depth_resolution
+        if r is not None and (isinstance(r, bool) or not isinstance(r, int) or r < 1):
+            raise ValueError(f"depth_resolution: expected None or a positive int, got {r!r}")
         poses = geometry.panorama_poses(p, h, n_views=cfg.n_pano_views)  # [n_cand, 12, 4, 4]
         n_cand, n_v = poses.shape[:2]
-        out = self.render(cloud, poses.reshape(-1, 4, 4), grid)
+        pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
+        out = self.render(pc, poses.reshape(-1, 4, 4))
         views = out.views.reshape(n_cand, n_v, -1)
         encoded = self.encode_panorama(views)
         g = cfg.grid_size
+        if depth_resolution is None:
+            depth = out.depth.reshape(n_cand, n_v, g, g)
+        else:
+            rgbd = self.render_rgbd(
+                pc,
+                rgb_cloud,
+                poses.reshape(-1, 4, 4),
+                resolution=depth_resolution,
+            )
+            depth = rgbd.depth.reshape(n_cand, n_v, depth_resolution, depth_resolution)
         return PanoramaRender(
             views=views,
             encoded=encoded,
             candidate=encoded.mean(1),
             regions=out.regions.reshape(n_cand, n_v, g, g, -1),
-            depth=out.depth.reshape(n_cand, n_v, g, g),
+            depth=depth,
         )
 
     def render_rgbd(

@@ -4,6 +4,7 @@ fallbacks (a missing checkpoint is named together with the command that creates 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,12 @@ DEFAULT_HOUSES = ASSETS / "episodes" / "houses"
 DEFAULT_WAYPOINTS = ASSETS / "policy" / "waypoints.pt"
 DEFAULT_HNR = ASSETS / "hnr" / "hnr_small.pt"
 DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip.pt"
+
+#: agent settings that earlier policy checkpoints record and the agent no longer has, with why
+RETIRED_AGENT_SETTINGS = {
+    "lookahead_depth_size": "HNR's lookahead depth now comes from its RGB-D branch, see "
+    "AgentConfig.lookahead_depth_resolution and waypoint_depth_size",
+}
 
 
 def default_policy_path(variant: str) -> Path:
@@ -205,6 +212,14 @@ def load_setup(
                 "create it with the HNR pre-training command (hnr-pretrain)"
             )
     agent_kw = dict(meta.get("agent", {}))
+    known = {f.name for f in dataclasses.fields(AgentConfig)}
+    for key in sorted(set(agent_kw) - known):
+        if key not in RETIRED_AGENT_SETTINGS:
+            raise ValueError(
+                f"checkpoint file {str(path)!r}: unknown agent setting {key!r} "
+                f"(expected AgentConfig fields: {sorted(known)})"
+            )
+        notes.append(f"agent: ignoring {key}={agent_kw.pop(key)!r} ({RETIRED_AGENT_SETTINGS[key]})")
     agent_kw.update(
         variant=variant,
         waypoint_source=source,
