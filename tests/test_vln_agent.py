@@ -270,3 +270,33 @@ def test_agent_config_errors_name_the_argument():
         AgentConfig(variant="nerf")
     with pytest.raises(ValueError, match="max_decisions"):
         AgentConfig(max_decisions=0)
+
+
+def test_lookahead_depth_evaluation_rows(world, clip):
+    from hnr_taichi.model import HNR, HNRConfig
+    from vln_policy.cli.lookahead_depth import evaluate_lookahead_depth
+
+    torch.manual_seed(0)
+    hnr = HNR(HNRConfig.small(n_samples=16, mlp_layers=1, view_layers=1)).eval()
+    eps = tiny_episodes(world, 2, seed=5)
+    wp = _RecordingPredictor()
+    out = evaluate_lookahead_depth(
+        eps,
+        lambda ep: world,
+        clip,
+        hnr,
+        wp,
+        observed=1,
+        resolutions=[4],
+        upsample=32,
+        view_resolution=56,
+    )
+    assert out["n_panoramas"] == 2
+    assert set(out["rows"]) == {"real", "feature_7x7", "feature_7x7_nearest16", "rgbd_4"}
+    for name, row in out["rows"].items():
+        assert row["recall"] is None or 0.0 <= row["recall"] <= 1.0
+        assert row["n_total"] == out["rows"]["real"]["n_total"]  # the same targets
+    assert out["rows"]["rgbd_4"]["depth_l1_m"] >= 0 and out["rows"]["real"]["depth_l1_m"] is None
+    assert {(1, 12, 56, 56), (1, 12, 32, 32), (1, 12, 16, 16)} == set(wp.seen)
+    with pytest.raises(ValueError, match="observed"):
+        evaluate_lookahead_depth(eps, lambda ep: world, clip, hnr, wp, observed=0)
