@@ -293,7 +293,7 @@ def test_lookahead_depth_evaluation_rows(world, clip):
     )
     assert out["n_panoramas"] == 2
     assert set(out["rows"]) == {"real", "feature_7x7", "feature_7x7_nearest16", "rgbd_4"}
-    for name, row in out["rows"].items():
+    for row in out["rows"].values():
         assert row["recall"] is None or 0.0 <= row["recall"] <= 1.0
         assert row["n_total"] == out["rows"]["real"]["n_total"]  # the same targets
     assert out["rows"]["rgbd_4"]["depth_l1_m"] >= 0 and out["rows"]["real"]["depth_l1_m"] is None

@@ -1,0 +1,35 @@
+"""The shipped HNR checkpoints: they load, belong to the shipped CLIP, and are what their
+notes say (the ablation models differ from the main one in exactly their flag)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hnr_taichi import load_checkpoint
+from hnr_taichi.pretrain import clip_file_sha256
+
+HNR_DIR = Path(__file__).resolve().parents[1] / "assets" / "hnr"
+SHIPPED = {
+    "hnr_small.pt": {},
+    "ablations/hnr_small_no_pos.pt": {"use_pos_embedding": False},
+    "ablations/hnr_small_k6.pt": {"k_neighbors": 6},
+}
+
+
+@pytest.fixture(scope="module")
+def main_config() -> dict:
+    return dict(load_checkpoint(HNR_DIR / "hnr_small.pt", expected_model="hnr").config)
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_hnr_checkpoint(name, main_config):
+    path = HNR_DIR / name
+    ckpt = load_checkpoint(path, expected_model="hnr")
+    assert ckpt.extra["clip_sha256"] == clip_file_sha256("synthetic"), (
+        f"{path} was trained against another CLIP file: retrain it (assets/hnr/README.md)"
+    )
+    assert ckpt.state["step"] == 2093 and ckpt.state["stats"]
+    diff = {k: v for k, v in ckpt.config.items() if main_config.get(k) != v}
+    assert diff == SHIPPED[name]
