@@ -292,7 +292,14 @@ def test_lookahead_depth_evaluation_rows(world, clip):
         view_resolution=56,
     )
     assert out["n_panoramas"] == 2
-    assert set(out["rows"]) == {"real", "feature_7x7", "feature_7x7_nearest16", "rgbd_4"}
+    assert set(out["rows"]) == {
+        "real",
+        "real_16",
+        "real_16_up",
+        "feature_7x7",
+        "feature_7x7_nearest16",
+        "rgbd_4",
+    }
     for row in out["rows"].values():
         assert row["recall"] is None or 0.0 <= row["recall"] <= 1.0
         assert row["n_total"] == out["rows"]["real"]["n_total"]  # the same targets

@@ -7,7 +7,8 @@ unvisited node. The waypoint predictor then runs on several depth sources of tha
 its candidates are scored against the occupancy grid's navigable openings there (the
 predictor's training targets; `waypoint_recall`):
 
-- ``real``: the real depth (the ground-truth-lookahead variant's input);
+- ``real``: the real depth (the ground-truth-lookahead variant's input); ``real_16``: it
+  area-downsized to 16 x 16; ``real_16_up``: that bilinear to ``--upsample``;
 - ``rgbd_R``: HNR's RGB-D branch at R x R per view, bilinear to ``--upsample`` (the agent's
   default is R = 12, 64);
 - ``feature_7x7``: the feature branch's 7 x 7 region depth, bilinear to ``--upsample``;
@@ -127,6 +128,9 @@ def evaluate_lookahead_depth(
         real = world.render_panorama(target, h, resolution=view_resolution, ids=False).depth
         real_t = torch.from_numpy(real)[None].float()
         score("real", real_t, free)
+        real16 = F.interpolate(real_t, size=(16, 16), mode="area")
+        score("real_16", real16, free)
+        score("real_16_up", F.interpolate(real16, size=(upsample, upsample), mode="bilinear"), free)
         prepared = hnr.prepare(cloud)
         pos, hd = torch.as_tensor(target)[None], torch.tensor([h])
         with torch.no_grad():
