@@ -97,3 +97,26 @@ def test_sampling_properties(points, rays, near, span, n_samples, radius, cap):
     if s.t.numel() > 0:
         dist = torch.cdist(s.positions.double(), pts.double()).min(1).values
         assert (dist <= radius * (1 + 1e-5) + 1e-6).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("cap", [1, 3, 64])
+def test_first_within_is_any_within_up_to_the_cap(indoor, dtype, cap):
+    """The capped pass (each ray stops at its cap-th hit) keeps exactly the first ``cap`` of
+    what the uncapped test keeps."""
+    from hnr_taichi.ops.neighbors import any_within, first_within
+
+    pts = indoor.to(dtype)
+    grid = ht.build_hash_grid(pts, 1.0)
+    g = torch.Generator().manual_seed(1)
+    lo, hi = pts.min(0).values, pts.max(0).values
+    samples = lo + (hi - lo) * torch.rand(50, 40, 3, generator=g, dtype=dtype)
+    full = any_within(grid, samples.reshape(-1, 3), 0.3).reshape(50, 40)
+    want = full & (torch.cumsum(full, 1) <= cap)
+    got = first_within(grid, samples, 0.3, cap)
+    assert got.dtype == torch.bool and torch.equal(got, want)
+    assert 0 < int(full.sum()) < full.numel()
+    with pytest.raises(ValueError, match="cap"):
+        first_within(grid, samples, 0.3, 0)
+    with pytest.raises(ValueError, match="samples"):
+        first_within(grid, samples.reshape(-1, 3), 0.3, 2)

@@ -221,14 +221,118 @@ def _knn_kernel(dtype: torch.dtype, k: int):
 
 @functools.cache
 def _occupied_kernel(dtype: torch.dtype):
-    """Kernel factory: for each query, 1 if some point lies within the radius, else 0."""
+    """Kernel factory: ``(per_query, per_ray)``. ``per_query``: for each query, 1 if some point
+    lies within the radius, else 0. ``per_ray``: the same test on the ``[n_rays, n]`` samples
+    of each ray, front to back, stopping after the first ``cap`` hits of the ray (the
+    samples after them are left 0): what a capped ``sample_rays`` keeps, without testing the
+    samples it would drop."""
     ensure_init()
     dt = _TI_DTYPES[dtype]
 
     _box_gap2, _cell_gap2 = _gap_funcs(dtype)
 
+    @ti.func
+    def _occupied(
+        px: dt,
+        py: dt,
+        pz: dt,
+        points: ti.template(),
+        cell_lo: ti.template(),
+        cell_hi: ti.template(),
+        chunk_first: ti.template(),
+        chunk_offsets: ti.template(),
+        chunk_lo: ti.template(),
+        chunk_hi: ti.template(),
+        neighbor_mask: ti.template(),
+        stencil: ti.template(),
+        cell_size: dt,
+        r2: dt,
+        mask: ti.i64,
+    ) -> ti.i32:
+        fx = ti.floor(px / cell_size)
+        fy = ti.floor(py / cell_size)
+        fz = ti.floor(pz / cell_size)
+        cx = ti.cast(fx, ti.i64)
+        cy = ti.cast(fy, ti.i64)
+        cz = ti.cast(fz, ti.i64)
+        # the query's offset inside its cell, for a memory-free bound on each stencil cell;
+        # tol covers the rounding of point-to-cell assignment
+        ox = px - fx * cell_size
+        oy = py - fy * cell_size
+        oz = pz - fz * cell_size
+        tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
+        # with the 27-cell stencil, only neighbours flagged as occupied are visited, by
+        # iterating over the set bits of the cell's mask (lowest = nearest offset first)
+        n_st = stencil.shape[0]
+        use_mask = n_st == 27
+        nmask = 0
+        if use_mask:
+            nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
+        found = 0
+        s = -1
+        while True:
+            if use_mask:
+                if nmask == 0:
+                    break
+                low = nmask & (-nmask)
+                s = 31 - ti.math.clz(low)
+                nmask = nmask ^ low
+            else:
+                s += 1
+                if s >= n_st:
+                    break
+            sx = stencil[s, 0]
+            sy = stencil[s, 1]
+            sz = stencil[s, 2]
+            glb = _cell_gap2(sx, sy, sz, ox, oy, oz, cell_size, tol)
+            c0 = 0
+            c1 = 0
+            slot = ti.cast(0, ti.i64)
+            if glb <= r2:
+                slot = _hash(cx + sx, cy + sy, cz + sz, mask)
+                c0 = chunk_first[slot]
+                c1 = chunk_first[slot + 1]
+            if c1 > c0:
+                lb = _box_gap2(
+                    cell_lo[slot, 0],
+                    cell_lo[slot, 1],
+                    cell_lo[slot, 2],
+                    cell_hi[slot, 0],
+                    cell_hi[slot, 1],
+                    cell_hi[slot, 2],
+                    px,
+                    py,
+                    pz,
+                )
+                if lb <= r2:
+                    for c in range(c0, c1):
+                        lbc = _box_gap2(
+                            chunk_lo[c, 0],
+                            chunk_lo[c, 1],
+                            chunk_lo[c, 2],
+                            chunk_hi[c, 0],
+                            chunk_hi[c, 1],
+                            chunk_hi[c, 2],
+                            px,
+                            py,
+                            pz,
+                        )
+                        if lbc <= r2:
+                            for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
+                                dx = points[j, 0] - px
+                                dy = points[j, 1] - py
+                                dz = points[j, 2] - pz
+                                if dx * dx + dy * dy + dz * dz <= r2:
+                                    found = 1
+                                    break
+                        if found == 1:
+                            break
+            if found == 1:
+                break
+        return found
+
     @ti.kernel
-    def _sample_rays_fwd(
+    def _per_query(
         queries: ti.types.ndarray(dtype=dt, ndim=2),
         points: ti.types.ndarray(dtype=dt, ndim=2),
         cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
@@ -245,92 +349,69 @@ def _occupied_kernel(dtype: torch.dtype):
         out: ti.types.ndarray(dtype=ti.u8, ndim=1),
     ):
         for q in range(queries.shape[0]):
-            px = queries[q, 0]
-            py = queries[q, 1]
-            pz = queries[q, 2]
-            fx = ti.floor(px / cell_size)
-            fy = ti.floor(py / cell_size)
-            fz = ti.floor(pz / cell_size)
-            cx = ti.cast(fx, ti.i64)
-            cy = ti.cast(fy, ti.i64)
-            cz = ti.cast(fz, ti.i64)
-            # the query's offset inside its cell, for a memory-free bound on each stencil cell;
-            # tol covers the rounding of point-to-cell assignment
-            ox = px - fx * cell_size
-            oy = py - fy * cell_size
-            oz = pz - fz * cell_size
-            tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
-            # with the 27-cell stencil, only neighbours flagged as occupied are visited, by
-            # iterating over the set bits of the cell's mask (lowest = nearest offset first)
-            n_st = stencil.shape[0]
-            use_mask = n_st == 27
-            nmask = 0
-            if use_mask:
-                nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
-            found = 0
-            s = -1
-            while True:
-                if use_mask:
-                    if nmask == 0:
-                        break
-                    low = nmask & (-nmask)
-                    s = 31 - ti.math.clz(low)
-                    nmask = nmask ^ low
-                else:
-                    s += 1
-                    if s >= n_st:
-                        break
-                sx = stencil[s, 0]
-                sy = stencil[s, 1]
-                sz = stencil[s, 2]
-                glb = _cell_gap2(sx, sy, sz, ox, oy, oz, cell_size, tol)
-                c0 = 0
-                c1 = 0
-                slot = ti.cast(0, ti.i64)
-                if glb <= r2:
-                    slot = _hash(cx + sx, cy + sy, cz + sz, mask)
-                    c0 = chunk_first[slot]
-                    c1 = chunk_first[slot + 1]
-                if c1 > c0:
-                    lb = _box_gap2(
-                        cell_lo[slot, 0],
-                        cell_lo[slot, 1],
-                        cell_lo[slot, 2],
-                        cell_hi[slot, 0],
-                        cell_hi[slot, 1],
-                        cell_hi[slot, 2],
-                        px,
-                        py,
-                        pz,
-                    )
-                    if lb <= r2:
-                        for c in range(c0, c1):
-                            lbc = _box_gap2(
-                                chunk_lo[c, 0],
-                                chunk_lo[c, 1],
-                                chunk_lo[c, 2],
-                                chunk_hi[c, 0],
-                                chunk_hi[c, 1],
-                                chunk_hi[c, 2],
-                                px,
-                                py,
-                                pz,
-                            )
-                            if lbc <= r2:
-                                for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
-                                    dx = points[j, 0] - px
-                                    dy = points[j, 1] - py
-                                    dz = points[j, 2] - pz
-                                    if dx * dx + dy * dy + dz * dz <= r2:
-                                        found = 1
-                                        break
-                            if found == 1:
-                                break
-                if found == 1:
-                    break
+            found = _occupied(
+                queries[q, 0],
+                queries[q, 1],
+                queries[q, 2],
+                points,
+                cell_lo,
+                cell_hi,
+                chunk_first,
+                chunk_offsets,
+                chunk_lo,
+                chunk_hi,
+                neighbor_mask,
+                stencil,
+                cell_size,
+                r2,
+                mask,
+            )
             out[q] = ti.cast(found, ti.u8)
 
-    return _sample_rays_fwd
+    @ti.kernel
+    def _per_ray(
+        samples: ti.types.ndarray(dtype=dt, ndim=3),
+        points: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
+        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
+        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        cell_size: dt,
+        r2: dt,
+        mask: ti.i64,
+        cap: ti.i32,
+        out: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    ):
+        for ray in range(samples.shape[0]):
+            hits = 0
+            for i in range(samples.shape[1]):
+                found = 0
+                if hits < cap:
+                    found = _occupied(
+                        samples[ray, i, 0],
+                        samples[ray, i, 1],
+                        samples[ray, i, 2],
+                        points,
+                        cell_lo,
+                        cell_hi,
+                        chunk_first,
+                        chunk_offsets,
+                        chunk_lo,
+                        chunk_hi,
+                        neighbor_mask,
+                        stencil,
+                        cell_size,
+                        r2,
+                        mask,
+                    )
+                hits += found
+                out[ray, i] = ti.cast(found, ti.u8)
+
+    return _per_query, _per_ray
 
 
 def knn_query(queries, points, order, *grid_arrays, cell_size, radius, table_size, k):
@@ -358,8 +439,18 @@ def knn_query(queries, points, order, *grid_arrays, cell_size, radius, table_siz
 def any_within(queries, points, *grid_arrays, cell_size, radius, table_size):
     """``[n_queries]`` uint8 mask: 1 where some point lies within ``radius`` of the query."""
     out = torch.empty((queries.shape[0],), dtype=torch.uint8, device=queries.device)
-    _occupied_kernel(queries.dtype)(
+    _occupied_kernel(queries.dtype)[0](
         queries, points, *grid_arrays, cell_size, radius * radius, table_size - 1, out
+    )
+    return out
+
+
+def any_within_capped(samples, points, *grid_arrays, cell_size, radius, table_size, cap):
+    """``[n_rays, n]`` uint8 mask of the samples ``[n_rays, n, 3]`` that have a point within
+    ``radius``, keeping only the first ``cap`` such samples of each ray (the rest 0)."""
+    out = torch.empty(samples.shape[:2], dtype=torch.uint8, device=samples.device)
+    _occupied_kernel(samples.dtype)[1](
+        samples, points, *grid_arrays, cell_size, radius * radius, table_size - 1, cap, out
     )
     return out
 

@@ -267,6 +267,20 @@ def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> 
     return Neighbors(idx=idx, dist=dist2.sqrt_(), counts=counts)
 
 
+def _occupancy_arrays(g: HashGrid, r: float) -> tuple:
+    return (
+        g.sorted_points,
+        g.cell_lo,
+        g.cell_hi,
+        g.chunk_first,
+        g.chunk_offsets,
+        g.chunk_lo,
+        g.chunk_hi,
+        g.neighbor_mask,
+        stencil(g, r),
+    )
+
+
 def any_within(grid: HashGrid, queries: torch.Tensor, radius: float) -> torch.Tensor:
     """``[n_queries]`` bool: whether any point of the grid lies within ``radius`` (inclusive)."""
     from ..kernels.neighbors import any_within as _any_within
@@ -277,18 +291,31 @@ def any_within(grid: HashGrid, queries: torch.Tensor, radius: float) -> torch.Te
     if q.shape[0] == 0 or g.n_points == 0:
         return torch.zeros((q.shape[0],), dtype=torch.bool, device=q.device)
     out = _any_within(
-        q,
-        g.sorted_points,
-        g.cell_lo,
-        g.cell_hi,
-        g.chunk_first,
-        g.chunk_offsets,
-        g.chunk_lo,
-        g.chunk_hi,
-        g.neighbor_mask,
-        stencil(g, r),
+        q, *_occupancy_arrays(g, r), cell_size=g.cell_size, radius=r, table_size=g.table_size
+    )
+    return out.bool()
+
+
+def first_within(grid: HashGrid, samples: torch.Tensor, radius: float, cap: int) -> torch.Tensor:
+    """``[n_rays, n]`` bool: ``any_within`` of the samples ``[n_rays, n, 3]`` of each ray, kept
+    only for the first ``cap`` samples of the ray that pass (the later ones are False and are
+    never tested): ``m = any_within(...); m & (cumsum(m, 1) <= cap)``, in one pass that stops
+    each ray at its ``cap``-th hit."""
+    from ..kernels.neighbors import any_within_capped
+
+    g = _check_grid(grid)
+    r = _check_radius(radius, g)
+    cap = _checks.positive_int("cap", cap)
+    x = _checks.tensor("samples", samples, ndim=3, last=3, shape_doc="[n_rays, n, 3]")
+    q = _check_queries("samples", x.reshape(-1, 3), g).reshape(x.shape)
+    if q.shape[0] * q.shape[1] == 0 or g.n_points == 0:
+        return torch.zeros(q.shape[:2], dtype=torch.bool, device=q.device)
+    out = any_within_capped(
+        q.contiguous(),
+        *_occupancy_arrays(g, r),
         cell_size=g.cell_size,
         radius=r,
         table_size=g.table_size,
+        cap=cap,
     )
     return out.bool()

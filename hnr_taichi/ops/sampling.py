@@ -7,7 +7,7 @@ from typing import NamedTuple
 import torch
 
 from . import _checks
-from .neighbors import HashGrid, _check_grid, any_within, max_coordinate
+from .neighbors import HashGrid, _check_grid, any_within, first_within, max_coordinate
 
 MAX_SAMPLES = 2**31 - 2  # samples are addressed by int32 offsets downstream (composite)
 
@@ -148,9 +148,10 @@ def sample_rays(
         )
     t = sample_times(lo, hi, n, dtype=o.dtype, device=o.device)
     positions = o[:, None, :] + t[None, :, None] * d[:, None, :]
-    keep = any_within(g, positions.reshape(-1, 3), r).reshape(n_rays, n)
-    if cap is not None:
-        keep &= torch.cumsum(keep, dim=1) <= cap
+    if cap is None:
+        keep = any_within(g, positions.reshape(-1, 3), r).reshape(n_rays, n)
+    else:  # each ray stops testing at its cap-th kept sample
+        keep = first_within(g, positions, r, cap)
     ray_indices, sample_idx = keep.nonzero(as_tuple=True)
     return RaySamples(
         ray_indices=ray_indices,
