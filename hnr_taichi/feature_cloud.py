@@ -312,6 +312,16 @@ class FeatureCloud:
         return pc
 
 
+def _check_rgbd(rgb: np.ndarray, depth: np.ndarray) -> None:
+    """RGB-D views: ``rgb`` uint8 ``[n_views, H, W, 3]``, ``depth [n_views, H, W]``."""
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(
+            f"rgb: expected uint8 [n_views, H, W, 3], got {rgb.dtype} {list(rgb.shape)}"
+        )
+    if depth.shape != rgb.shape[:3]:
+        raise ValueError(f"depth: expected shape {list(rgb.shape[:3])}, got {list(depth.shape)}")
+
+
 class RGBPointCloud:
     """An RGB point cloud: positions ``[n_points, 3]`` float32, colours ``[n_points, 3]`` float32
     in [0, 1] (torch tensors)."""
@@ -360,14 +370,7 @@ class RGBPointCloud:
             rgb, depth = rgb[None], depth[None]
         m = poses.detach().cpu().numpy() if isinstance(poses, torch.Tensor) else np.asarray(poses)
         m = m.reshape(-1, 4, 4).astype(np.float64)
-        if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(
-                f"rgb: expected uint8 [n_views, H, W, 3], got {rgb.dtype} {list(rgb.shape)}"
-            )
-        if depth.shape != rgb.shape[:3]:
-            raise ValueError(
-                f"depth: expected shape {list(rgb.shape[:3])}, got {list(depth.shape)}"
-            )
+        _check_rgbd(rgb, depth)
         if len(m) != len(rgb):
             raise ValueError(f"poses: expected {len(rgb)} poses, got {len(m)}")
         if not np.isfinite(m).all():
@@ -423,14 +426,7 @@ class RGBPointCloud:
             raise ValueError(f"stride: expected an int >= 1, got {stride!r}")
         rgb = np.asarray(rgb)
         depth = np.asarray(depth, np.float32)
-        if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(
-                f"rgb: expected uint8 [n_views, H, W, 3], got {rgb.dtype} {list(rgb.shape)}"
-            )
-        if depth.shape != rgb.shape[:3]:
-            raise ValueError(
-                f"depth: expected shape {list(rgb.shape[:3])}, got {list(depth.shape)}"
-            )
+        _check_rgbd(rgb, depth)
         d = np.ascontiguousarray(depth[:, ::stride, ::stride])
         c = np.ascontiguousarray(rgb[:, ::stride, ::stride])
         m = torch.as_tensor(poses)

@@ -246,18 +246,12 @@ def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> 
             dist=torch.full((n, kk), math.inf, dtype=q.dtype, device=q.device),
             counts=torch.zeros((n,), dtype=torch.int64, device=q.device),
         )
+    points, *tables = _occupancy_arrays(g, r)
     idx, dist2, counts = knn_query(
         q,
-        g.sorted_points,
+        points,
         g.order,
-        g.cell_lo,
-        g.cell_hi,
-        g.chunk_first,
-        g.chunk_offsets,
-        g.chunk_lo,
-        g.chunk_hi,
-        g.neighbor_mask,
-        stencil(g, r),
+        *tables,
         cell_size=g.cell_size,
         radius=r,
         table_size=g.table_size,
@@ -268,6 +262,7 @@ def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> 
 
 
 def _occupancy_arrays(g: HashGrid, r: float) -> tuple:
+    """The grid's arrays as the query kernels take them: sorted points, then the tables."""
     return (
         g.sorted_points,
         g.cell_lo,
