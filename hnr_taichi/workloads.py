@@ -28,8 +28,13 @@ def indoor_cloud(
     """
     if n_points < 0:
         raise ValueError(f"n_points: expected an int >= 0, got {n_points}")
+    sx, sy, sz = (float(v) for v in size)
+    if not (sx >= 8.0 and sy >= 8.0 and sz > 0.2):
+        raise ValueError(
+            f"size: expected at least 8 m in x and y (a 4 x 4 grid of rooms, each wall with a "
+            f"1 m door gap) and a height above 0.2 m, got {tuple(size)}"
+        )
     rng = np.random.default_rng(seed)
-    sx, sy, sz = size
     # each rectangle: origin, edge u, edge v (3-vectors)
     rects: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 

@@ -287,3 +287,20 @@ def test_sample_gives_the_queries_of_render(model, cloud):
     assert samples.n_rays == poses.shape[0] * 49 and samples.t.shape[0] == out.n_samples > 0
     assert samples.positions.shape == (out.n_samples, 3)
     assert 0 < capped.t.shape[0] < out.n_samples
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_rgbd_panorama_depth_of_empty_clouds(model, cloud, fused):
+    """The first step: no RGB points, or no features at all: defined depth, never NaN."""
+    with torch.no_grad():
+        p = model.render_panoramas(
+            cloud, CANDS[:1], [0.0], depth_resolution=4, rgb_cloud=RGBPointCloud.empty()
+        )
+        assert p.depth.shape == (1, 12, 4, 4) and torch.isfinite(p.depth).all()
+        empty = FeatureCloud.empty(512)
+        p = model.render_panoramas(
+            empty, CANDS[:1], [0.0], depth_resolution=4, rgb_cloud=RGBPointCloud.empty()
+        )
+        assert (p.depth == 0).all() and torch.isfinite(p.views).all()
+        out = model.render_rgbd(empty, None, _poses(1), resolution=4, fused=fused)
+    assert (out.rgb == 0).all() and (out.depth == 0).all() and (out.opacity == 0).all()

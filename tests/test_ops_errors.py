@@ -174,3 +174,11 @@ def test_wrong_device_is_a_clear_error(grid):
         ht.radius_knn(grid, meta, 4, 0.5)
     with pytest.raises(ValueError, match=r"points: expected a tensor on 'cpu'"):
         ht.build_hash_grid(meta, 0.5)
+
+
+def test_indoor_cloud_too_small_names_size():
+    from hnr_taichi.workloads import indoor_cloud
+
+    with pytest.raises(ValueError, match="size: expected at least 8 m"):
+        indoor_cloud(100, size=(6.0, 6.0, 3.0))
+    assert indoor_cloud(100, size=(8.0, 8.0, 3.0)).shape == (100, 3)

@@ -84,7 +84,9 @@ class RGBDMLP(nn.Module):
         """``neighbors [n, K, D]``, ``rgb_points [n, n_rgb, 7]`` -> ``colour [n, 3]``,
         ``sigma [n]``."""
         n = neighbors.shape[0]
-        return self.head(self.feature_input(neighbors.reshape(n, -1)), rgb_points)
+        return self.head(
+            self.feature_input(neighbors.reshape(n, self.k * self.feature_dim)), rgb_points
+        )
 
     def head(
         self, feature_pre: torch.Tensor, rgb_points: torch.Tensor
@@ -92,7 +94,7 @@ class RGBDMLP(nn.Module):
         """Everything after the feature input Linear (``feature_pre [n, width]``, its output)."""
         n = feature_pre.shape[0]
         f = self.feature_norm(feature_pre)
-        c = self.rgb_norm(self.rgb_input(rgb_points.reshape(n, -1)))
+        c = self.rgb_norm(self.rgb_input(rgb_points.reshape(n, self.n_rgb * 7)))
         out = self.output(self.hidden(F.relu(f + c)))
         return torch.sigmoid(out[:, :3]), F.relu(out[:, 3])
 

@@ -534,7 +534,8 @@ def render_rgbd_rays(
                 pre = fused_input_layer(tables, mlp.feature_input, idx, rel)
             else:
                 feats, valid = gather_neighbors(cloud.features, idx)
-                pre = mlp.feature_input(encoder(feats, rel, valid).reshape(hi - lo, -1))
+                enc = encoder(feats, rel, valid)
+                pre = mlp.feature_input(enc.reshape(hi - lo, mlp.k * cloud.features.shape[1]))
         with stage(timer, "knn"):
             rgb_in = _rgb_inputs(rgb, pos, head, cfg)
         with stage(timer, "mlp"), _autocast(device, bf16):
