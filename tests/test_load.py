@@ -69,13 +69,17 @@ def _kernel_step():
     return step
 
 
-@pytest.mark.parametrize("n_calls", [200, pytest.param(1000, marks=pytest.mark.slow)])
-def test_kernel_memory_stays_flat(n_calls, record_property):
-    before, growth = _growth(_kernel_step(), 30, n_calls)
+def _assert_flat(step, warm: int, n: int, label: str, record_property) -> None:
+    before, growth = _growth(step, warm, n)
     record_property("rss_before_mb", round(before, 1))
     record_property("rss_growth_mb", round(growth, 2))
-    print(f"kernels x{n_calls}: RSS {before:.1f} MiB, growth {growth:+.2f} MiB")
+    print(f"{label} x{n}: RSS {before:.1f} MiB, growth {growth:+.2f} MiB")
     assert growth < GROWTH_LIMIT_MB
+
+
+@pytest.mark.parametrize("n_calls", [200, pytest.param(1000, marks=pytest.mark.slow)])
+def test_kernel_memory_stays_flat(n_calls, record_property):
+    _assert_flat(_kernel_step(), 30, n_calls, "kernels", record_property)
 
 
 def _render_step():
@@ -94,11 +98,7 @@ def _render_step():
 
 @pytest.mark.parametrize("n_renders", [30, pytest.param(100, marks=pytest.mark.slow)])
 def test_hnr_render_memory_stays_flat(n_renders, record_property):
-    before, growth = _growth(_render_step(), 5, n_renders)
-    record_property("rss_before_mb", round(before, 1))
-    record_property("rss_growth_mb", round(growth, 2))
-    print(f"HNR renders x{n_renders}: RSS {before:.1f} MiB, growth {growth:+.2f} MiB")
-    assert growth < GROWTH_LIMIT_MB
+    _assert_flat(_render_step(), 5, n_renders, "HNR renders", record_property)
 
 
 def test_stress_script_smoke(tmp_path):

@@ -86,6 +86,7 @@ __all__ = [
     "EpisodeResult",
     "LookaheadAgent",
     "free_distances",
+    "lift_observation",
     "occupancy_waypoints",
     "teacher_targets",
 ]
@@ -267,6 +268,31 @@ def occupancy_waypoints(
     free = torch.from_numpy(free_distances(world, positions, headings))
     heat = waypoint_targets(free).heatmap
     return nms_waypoints(heat, max_candidates=max_candidates, threshold=threshold)
+
+
+def lift_observation(
+    cloud: FeatureCloud,
+    rgb_cloud: RGBPointCloud | None,
+    grid: torch.Tensor,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    position: np.ndarray,
+    heading: float,
+    step: int,
+    rgb_points_per_side: int = 28,
+) -> None:
+    """Add one observed panorama to an episode's clouds, in place: its CLIP grid features
+    ``[12, h, w, D]`` lifted with ``depth [12, H, W]`` into ``cloud``, and (when given) every
+    ``H // rgb_points_per_side``-th pixel of ``rgb [12, H, W, 3]`` into ``rgb_cloud`` (the
+    density of HNR's pre-training: 28 x 28 points per view)."""
+    poses = geometry.panorama_poses(
+        torch.as_tensor(np.asarray(position, np.float64))[None],
+        torch.tensor([heading], dtype=torch.float64),
+    )[0]
+    cloud.add_views(grid, torch.from_numpy(np.asarray(depth)), poses, step=step)
+    if rgb_cloud is not None:
+        stride = max(1, depth.shape[-1] // rgb_points_per_side)
+        rgb_cloud.append(RGBPointCloud.from_views(rgb, depth, poses, stride=stride))
 
 
 # ----------------------------------------------------------------------------- teacher
@@ -579,15 +605,17 @@ class LookaheadAgent:
         samples, node_ids, records, goal_d, kinds_l, agent_d = [], [], [], [], [], []
         for j, ep in enumerate(active):
             if ep.cloud is not None:
-                poses = geometry.panorama_poses(
-                    torch.as_tensor(positions[j])[None], torch.tensor([headings[j]])
-                )[0]
-                ep.cloud.add_views(grid[j], torch.from_numpy(obs[j].depth), poses, step=decision)
-                if ep.rgb_cloud is not None:
-                    stride = max(1, obs[j].depth.shape[-1] // cfg.rgb_points_per_side)
-                    ep.rgb_cloud.append(
-                        RGBPointCloud.from_views(obs[j].rgb, obs[j].depth, poses, stride=stride)
-                    )
+                lift_observation(
+                    ep.cloud,
+                    ep.rgb_cloud,
+                    grid[j],
+                    obs[j].rgb,
+                    obs[j].depth,
+                    positions[j],
+                    float(headings[j]),
+                    decision,
+                    cfg.rgb_points_per_side,
+                )
             keep = wps[j].mask[0]
             a = wps[j].angles[0][keep].float()
             r = wps[j].distances[0][keep].float()

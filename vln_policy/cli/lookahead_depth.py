@@ -81,7 +81,7 @@ def evaluate_lookahead_depth(
     """The comparison above on ``episodes`` (those with more than ``observed`` path nodes);
     ``world_for(episode)`` gives its `World`. Returns the JSON-ready summary."""
     from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud
-    from vln_policy.agent import AgentConfig, free_distances
+    from vln_policy.agent import AgentConfig, free_distances, lift_observation
     from vln_policy.waypoints import waypoint_recall, waypoint_targets
 
     if observed < 1:
@@ -116,12 +116,9 @@ def evaluate_lookahead_depth(
         for t in range(observed):
             h = _heading(path[t], path[t + 1])
             pano = world.render_panorama(path[t], h, resolution=view_resolution, ids=False)
-            poses = geometry.panorama_poses(torch.as_tensor(path[t])[None], torch.tensor([h]))[0]
             grid = clip.encode_views(torch.from_numpy(pano.rgb)).grid
             cloud = cloud if cloud is not None else FeatureCloud.empty(int(grid.shape[-1]))
-            cloud.add_views(grid, torch.from_numpy(pano.depth), poses, step=t)
-            stride = max(1, view_resolution // side)
-            rgb.append(RGBPointCloud.from_views(pano.rgb, pano.depth, poses, stride=stride))
+            lift_observation(cloud, rgb, grid, pano.rgb, pano.depth, path[t], h, t, side)
         target = path[observed]
         h = _heading(path[observed - 1], target)
         free = torch.from_numpy(free_distances(world, target[None], np.array([h])))
