@@ -140,9 +140,13 @@ def test_turn_words_follow_the_path_geometry(split):
     assert n_checked > 0
 
 
-def test_turn_landmarks_are_mostly_outside_the_previous_view(split):
-    stats = split.stats()
-    assert stats["landmarks"] > 0
+def test_turn_landmarks_are_mostly_outside_the_previous_view(world):
+    # a fraction needs enough landmarks to mean something: 12 paths over two houses
+    other = World.from_seed(SEED + 1, n_rooms=ROOMS, name=house_name(SEED + 1, ROOMS))
+    stats = generate_split(
+        [world, other], GeneratorConfig(seed=3, paths_per_house=6), "val_unseen"
+    ).stats()
+    assert stats["landmarks"] >= 8
     assert stats["lookahead_landmark_fraction"] >= 0.5
 
 

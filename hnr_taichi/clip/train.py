@@ -234,7 +234,7 @@ class DataConfig:
 
     cache_dir: str = "~/.cache/hnr_taichi/clip_data"  # shards live in <cache_dir>/<split>-<hash>
     train_seed_start: int = 1_000_000  # training houses: seeds train_seed_start + i
-    n_train_houses: int = 320  # number of training houses
+    n_train_houses: int = 1280  # number of training houses
     heldout_seed_start: int = 2_000_000  # held-out houses: seeds heldout_seed_start + i
     n_heldout_houses: int = 24  # number of held-out houses (zero-shot evaluation)
     min_rooms: int = 3  # rooms per house, drawn from [min_rooms, max_rooms]
@@ -254,6 +254,7 @@ class DataConfig:
     store_size: int = 112  # training samples are stored at this many pixels square
     resolution: int = 224  # render resolution (the views' size)
     houses_per_shard: int = 8  # houses per .npz shard
+    workers: int = 1  # processes rendering shards in parallel (not part of the cache key)
 
     def __post_init__(self) -> None:
         for name in (
@@ -264,6 +265,7 @@ class DataConfig:
             "resolution",
             "houses_per_shard",
             "grid",
+            "workers",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -734,7 +736,9 @@ def dataset_dir(cfg: DataConfig, split: str) -> Path:
         raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
     start = cfg.train_seed_start if split == "train" else cfg.heldout_seed_start
     key = {name: getattr(cfg, name) for name in _RENDER_FIELDS}
-    key.update(split=split, seed_start=start, version=1)
+    from hnr_taichi.world.houses import MESH_VERSION
+
+    key.update(split=split, seed_start=start, version=1, mesh_version=MESH_VERSION)
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
     return Path(cfg.cache_dir).expanduser() / f"{split}-{digest}"
 
@@ -751,8 +755,6 @@ def _build(
     seeds: Sequence[int],
     progress: Callable[[int, int], None] | None,
 ) -> list[Path]:
-    from hnr_taichi.world import World
-
     directory = dataset_dir(cfg, split)
     directory.mkdir(parents=True, exist_ok=True)
     categories = _catalog_categories()
@@ -761,6 +763,7 @@ def _build(
         info = {"data_config": dataclasses.asdict(cfg), "split": split, "categories": categories}
         _write_text_atomic(meta, json.dumps(info, indent=1))
     paths = []
+    todo = []
     n_shards = math.ceil(len(seeds) / cfg.houses_per_shard)
     for k in range(n_shards):
         chunk = seeds[k * cfg.houses_per_shard : (k + 1) * cfg.houses_per_shard]
@@ -770,17 +773,44 @@ def _build(
         if problem is not None:
             logger.warning("cached shard %s is unusable (%s); rendering it again", path, problem)
         if not path.exists() or problem is not None:
-            parts = []
-            for seed in chunk:
-                rng = np.random.default_rng([int(seed), 7])
-                n_rooms = int(rng.integers(cfg.min_rooms, cfg.max_rooms + 1))
-                world = World.from_seed(int(seed), n_rooms=n_rooms)
-                parts.append(render_house_samples(world, rng, cfg, categories, split))
-            write_shard(path, _concat(parts))
-            logger.info("wrote %s", path)
-        if progress is not None:
-            progress(k + 1, n_shards)
+            todo.append((path, list(chunk)))
+    done = n_shards - len(todo)
+    if progress is not None and done:
+        progress(done, n_shards)
+    jobs = [(cfg, split, str(path), chunk, categories) for path, chunk in todo]
+    if cfg.workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+            for _ in pool.imap_unordered(_render_shard, jobs):
+                done += 1
+                if progress is not None:
+                    progress(done, n_shards)
+    else:
+        for job in jobs:
+            _render_shard(job)
+            done += 1
+            if progress is not None:
+                progress(done, n_shards)
     return paths
+
+
+def _render_shard(job: tuple[DataConfig, str, str, list[int], list[str]]) -> str:
+    """Render the houses of one shard and write it atomically (a pool worker or inline)."""
+    from hnr_taichi.world import World
+
+    cfg, split, path, chunk, categories = job
+    if cfg.workers > 1:
+        torch.set_num_threads(1)
+    parts = []
+    for seed in chunk:
+        rng = np.random.default_rng([int(seed), 7])
+        n_rooms = int(rng.integers(cfg.min_rooms, cfg.max_rooms + 1))
+        world = World.from_seed(int(seed), n_rooms=n_rooms)
+        parts.append(render_house_samples(world, rng, cfg, categories, split))
+    write_shard(path, _concat(parts))
+    logger.info("wrote %s", path)
+    return path
 
 
 _SHARD_MEMBERS = ("images.npy", "captions.npy", "kind.npy", "category.npy", "house.npy")

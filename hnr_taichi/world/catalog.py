@@ -10,6 +10,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from hnr_taichi.world.furniture import FURNITURE_SHAPES
+
 __all__ = ["ROOM_TYPES", "Catalog", "Category", "assets_dir", "load_catalog"]
 
 logger = logging.getLogger(__name__)
@@ -23,20 +25,7 @@ ROOM_TYPES: tuple[str, ...] = (
     "dining room",
     "hallway",
 )
-SHAPES: tuple[str, ...] = (
-    "box",
-    "table",
-    "chair",
-    "sofa",
-    "bed",
-    "shelf",
-    "tub",
-    "toilet",
-    "plant",
-    "lamp",
-    "cylinder",
-    "tv",
-)
+SHAPES: tuple[str, ...] = FURNITURE_SHAPES
 
 
 def assets_dir() -> Path:

@@ -24,6 +24,7 @@ import trimesh
 from scipy import ndimage
 
 from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
+from hnr_taichi.world.furniture import furniture_parts
 from hnr_taichi.world.mesh import MeshData
 
 from ..files import atomic_write_bytes, atomic_write_json, file_sha256
@@ -46,6 +47,9 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 SPEC_VERSION = 1
+# Version of the meshes built from a spec (furniture parts): part of the house cache's key, so a
+# cached .glb of older meshes is never used. 2: per-category furniture (doors, drawers, basins).
+MESH_VERSION = 2
 WALL_HEIGHT = 2.6
 WALL_THICKNESS = 0.1
 DOOR_WIDTH = 0.9
@@ -381,138 +385,6 @@ def _box(ext: Any, ctr: Any) -> trimesh.Trimesh:
     )
 
 
-def _cyl(radius: float, height: float, ctr: Any, sections: int = 12) -> trimesh.Trimesh:
-    return trimesh.creation.cylinder(
-        radius=radius,
-        height=height,
-        sections=sections,
-        transform=trimesh.transformations.translation_matrix(ctr),
-    )
-
-
-def _shade(rgb: Any, f: float) -> np.ndarray:
-    return np.clip(np.asarray(rgb, float) * f, 0, 255).astype(np.uint8)
-
-
-def _object_parts(
-    shape: str, d: float, w: float, h: float, rgb: Any
-) -> list[tuple[trimesh.Trimesh, np.ndarray]]:
-    """Parts of an object in its local frame (x = facing direction, footprint centred at the
-    origin, z from 0 to h), each with an RGB colour."""
-    c = np.asarray(rgb, np.uint8)
-    dark, light = _shade(c, 0.6), _shade(c, 1.25)
-    if shape == "table":
-        top = 0.04
-        leg = min(0.06, 0.2 * min(d, w))
-        parts = [(_box((d, w, top), (0, 0, h - top / 2)), c)]
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                parts.append(
-                    (
-                        _box(
-                            (leg, leg, h - top),
-                            (sx * (d - leg) / 2, sy * (w - leg) / 2, (h - top) / 2),
-                        ),
-                        dark,
-                    )
-                )
-        return parts
-    if shape == "chair":
-        seat = 0.45
-        leg = 0.04
-        parts = [
-            (_box((d, w, 0.05), (0, 0, seat)), c),
-            (_box((0.05, w, h - seat), (-d / 2 + 0.025, 0, (seat + h) / 2)), c),
-        ]
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                parts.append(
-                    (
-                        _box((leg, leg, seat), (sx * (d - leg) / 2, sy * (w - leg) / 2, seat / 2)),
-                        dark,
-                    )
-                )
-        return parts
-    if shape == "sofa":
-        base = 0.42
-        arm = min(0.15, 0.15 * w)
-        return [
-            (_box((d, w, base), (0, 0, base / 2)), c),
-            (_box((0.2, w, h - base), (-d / 2 + 0.1, 0, (base + h) / 2)), dark),
-            (_box((d, arm, 0.2), (0, w / 2 - arm / 2, base + 0.1)), dark),
-            (_box((d, arm, 0.2), (0, -w / 2 + arm / 2, base + 0.1)), dark),
-        ]
-    if shape == "bed":
-        frame = 0.3
-        return [
-            (_box((d, w, frame), (0, 0, frame / 2)), _shade((120, 75, 40), 1.0)),
-            (_box((d - 0.1, w - 0.06, h - frame), (0.05, 0, (frame + h) / 2)), c),
-            (_box((0.08, w, 1.0), (-d / 2 + 0.04, 0, 0.5)), _shade((120, 75, 40), 0.8)),
-            (_box((0.35, w * 0.7, 0.1), (-d / 2 + 0.3, 0, h + 0.05)), _shade((235, 235, 230), 1.0)),
-        ]
-    if shape == "shelf":
-        parts = [
-            (_box((d, 0.03, h), (0, w / 2 - 0.015, h / 2)), c),
-            (_box((d, 0.03, h), (0, -w / 2 + 0.015, h / 2)), c),
-            (_box((0.02, w, h), (-d / 2 + 0.01, 0, h / 2)), dark),
-        ]
-        n = max(3, int(h / 0.4))
-        for k in range(n + 1):
-            z = min(h - 0.015, 0.015 + k * (h - 0.03) / n)
-            parts.append((_box((d, w, 0.03), (0, 0, z)), c))
-        return parts
-    if shape == "tub":
-        wall = 0.08
-        return [
-            (_box((d, w, 0.1), (0, 0, 0.05)), c),
-            (_box((wall, w, h), (d / 2 - wall / 2, 0, h / 2)), c),
-            (_box((wall, w, h), (-d / 2 + wall / 2, 0, h / 2)), c),
-            (_box((d, wall, h), (0, w / 2 - wall / 2, h / 2)), light),
-            (_box((d, wall, h), (0, -w / 2 + wall / 2, h / 2)), light),
-        ]
-    if shape == "toilet":
-        return [
-            (_box((0.2, w, h), (-d / 2 + 0.1, 0, h / 2)), c),
-            (_cyl(min(w, d - 0.2) / 2, 0.42, (0.1, 0, 0.21)), light),
-        ]
-    if shape == "plant":
-        pot_h = 0.3 * h
-        r = min(d, w) / 2
-        return [
-            (_cyl(r * 0.6, pot_h, (0, 0, pot_h / 2)), _shade((170, 90, 50), 1.0)),
-            (
-                trimesh.creation.icosphere(
-                    subdivisions=1, radius=min(r, 0.35 * h)
-                ).apply_translation((0, 0, pot_h + (h - pot_h) / 2)),
-                c,
-            ),
-        ]
-    if shape == "lamp":
-        r = min(d, w) / 2
-        return [
-            (_cyl(r * 0.6, 0.04, (0, 0, 0.02)), dark),
-            (_cyl(0.02, h - 0.3, (0, 0, (h - 0.3) / 2)), dark),
-            (
-                trimesh.creation.cone(radius=r, height=0.3, sections=12).apply_translation(
-                    (0, 0, h - 0.3)
-                ),
-                c,
-            ),
-        ]
-    if shape == "cylinder":
-        return [(_cyl(min(d, w) / 2, h, (0, 0, h / 2)), c)]
-    if shape == "tv":
-        return [
-            (_box((0.06, w, h * 0.8), (0, 0, h * 0.2 + h * 0.4)), _shade((20, 20, 25), 1.0)),
-            (_box((d, 0.3, h * 0.2), (0, 0, h * 0.1)), c),
-        ]
-    # box
-    return [
-        (_box((d, w, h), (0, 0, h / 2)), c),
-        (_box((0.01, w * 0.9, h * 0.8), (d / 2 + 0.005, 0, h * 0.5)), light),
-    ]
-
-
 def _coloured(parts: list[tuple[trimesh.Trimesh, np.ndarray]]) -> trimesh.Trimesh:
     meshes = []
     for m, c in parts:
@@ -629,7 +501,7 @@ def build_house_mesh(spec: HouseSpec, catalog: Catalog | None = None) -> trimesh
     for obj in spec.objects:
         cat = catalog.categories[obj.category]
         d, w, hh = obj.size
-        parts = _object_parts(cat.shape, d, w, hh, obj.rgb)
+        parts = furniture_parts(cat.shape, d, w, hh, obj.rgb)
         m = _coloured(parts)
         tf = trimesh.transformations.rotation_matrix(obj.yaw, (0, 0, 1))
         tf[:3, 3] = [obj.position[0], obj.position[1], obj.position[2]]
@@ -995,7 +867,7 @@ def cached_house(
     rebuilt, with a warning, so a damaged cache never reaches the renderer.
     """
     d = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    stem = d / f"house_s{int(seed)}_r{int(n_rooms)}_v{SPEC_VERSION}"
+    stem = d / f"house_s{int(seed)}_r{int(n_rooms)}_v{SPEC_VERSION}m{MESH_VERSION}"
     glb, js, digests = (stem.with_suffix(s) for s in (".glb", ".json", ".sha256"))
     if glb.exists() or js.exists() or digests.exists():
         problem = _cache_problem(glb, js, digests, int(seed), int(n_rooms))
