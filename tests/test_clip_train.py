@@ -20,6 +20,10 @@ from hnr_taichi.clip.train import (
     ObjectInfo,
     SampleShard,
     TrainConfig,
+    _colour_category_scores,
+    _fill,
+    _shard_problem,
+    _top1,
     caption_object,
     caption_region,
     caption_view,
@@ -110,11 +114,21 @@ def test_shard_round_trip(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["a.npz"]  # no temporary file left behind
 
     with_boxes = dataclasses.replace(
-        shard, boxes=np.array([[0, 0, 4, 4]] * 3, np.float32), view_index=np.array([0, 2, 1])
+        shard,
+        boxes=np.array([[0, 0, 4, 4]] * 3, np.float32),
+        view_index=np.array([0, 2, 1]),
+        colours=["blue", "white", "orange"],
+        view_rooms=["kitchen", "office", "bedroom"],
     )
     back = read_shard(write_shard(tmp_path / "b.npz", with_boxes))
     np.testing.assert_array_equal(back.boxes, with_boxes.boxes)
     np.testing.assert_array_equal(back.view_index, with_boxes.view_index)
+    assert back.colours == with_boxes.colours and back.view_rooms == with_boxes.view_rooms
+    assert _shard_problem(tmp_path / "b.npz") is None
+    # an evaluation shard of an older version (no colours / rooms) is rendered again
+    old = tmp_path / "old.npz"
+    np.savez(old, **{k: v for k, v in np.load(tmp_path / "b.npz").items() if k != "colours"})
+    assert "colours.npy" in _shard_problem(old)
 
     bad = tmp_path / "bad.npz"
     bad.write_bytes(path.read_bytes()[:100])
@@ -212,6 +226,10 @@ def test_train_resume_is_exact(tmp_path):
     summary = train(full)
     assert summary["steps_done"] == 6 and np.isfinite(summary["final_loss"])
     assert 0.0 <= summary["zero_shot"]["top1"] <= summary["zero_shot"]["top5"] <= 1.0
+    assert 0.0 <= summary["zero_shot"]["colour_category"]["top1"] <= 1.0
+    assert (
+        summary["zero_shot"]["room"]["n"] > 0 and 0.0 <= summary["zero_shot"]["room"]["top1"] <= 1.0
+    )
     for name in ("config.json", "versions.json", "log.jsonl", "eval.json", "checkpoint.pt"):
         assert (tmp_path / "full" / name).is_file(), name
     exported = load_clip(summary["output"])  # the exported model loads as a CLIP
@@ -243,3 +261,53 @@ def test_cli_help(capsys):
     assert info.value.code == 0
     out = capsys.readouterr().out
     assert "--max-minutes" in out and "--resume" in out
+
+
+def test_prompts_take_the_right_article():
+    assert _fill(
+        "a photo of a {colour} {category}", "colour", colour="orange", category="sofa"
+    ) == ("a photo of an orange sofa")
+    assert _fill("a photo of a {colour} {category}", "colour", colour="red", category="oven") == (
+        "a photo of a red oven"
+    )
+    assert _fill("a view of a {room}", "room", room="office") == "a view of an office"
+
+
+def test_top1_counts_hits_per_class():
+    scores = torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.7, 0.3]])
+    report = _top1(scores, torch.tensor([0, 1, 1]), ["a", "b"])
+    assert report["top1"] == pytest.approx(2 / 3)
+    assert report["per_class"] == {"a": {"n": 1, "top1": 1.0}, "b": {"n": 2, "top1": 0.5}}
+
+
+class _OneHotText:
+    """A stand-in encoder: prompt i embeds as the i-th unit vector."""
+
+    def __init__(self):
+        self.prompts: list[str] = []
+
+    def text_embeddings(self, prompts, normalize=True):
+        self.prompts = list(prompts)
+        return torch.eye(len(prompts))
+
+
+def test_colour_category_scores_name_pair_and_colour():
+    from hnr_taichi.world import load_catalog
+
+    catalog = load_catalog()
+    names = list(catalog.categories)
+    enc = _OneHotText()
+    pairs = [(c, col) for c in names for col in catalog.categories[c].colours]
+    sofa = names.index("sofa")
+    # crop 0: the exact pair (blue sofa); crop 1: right category, wrong colour (grey for red)
+    i_blue, i_grey = pairs.index(("sofa", "blue")), pairs.index(("sofa", "grey"))
+    emb = torch.zeros(2, len(pairs))
+    emb[0, i_blue] = 1.0
+    emb[1, i_grey] = 1.0
+    labels = torch.tensor([sofa, sofa])
+    report = _colour_category_scores(enc, emb, labels, ["blue", "red"], "a {colour} {category}")
+    assert enc.prompts[i_blue] == "a blue sofa" and len(enc.prompts) == len(pairs)
+    assert report["top1"] == 0.5 and report["n"] == 2
+    assert report["colour_given_category_top1"] == 0.5
+    n_sofa = len(catalog.categories["sofa"].colours)
+    assert report["colour_given_category_chance"] == pytest.approx(1 / n_sofa)

@@ -120,6 +120,8 @@ VIEW_TEMPLATES: tuple[str, ...] = (
 )
 EMPTY_VIEW_TEMPLATES: tuple[str, ...] = ("a view of {room_a}", "an empty {room}")
 EVAL_TEMPLATE = "a photo of a {category}"  # zero-shot prompt ("a"/"an" fixed by the article)
+EVAL_PAIR_TEMPLATE = "a photo of a {colour} {category}"  # colour + category among all pairs
+EVAL_ROOM_TEMPLATE = "a view of a {room}"  # room type of a whole view among all room types
 
 
 # ----------------------------------------------------------------------------- captions
@@ -403,6 +405,8 @@ class EvalConfig:
     data: DataConfig = field(default_factory=DataConfig)  # which held-out houses (and cache)
     weights: str = "synthetic"  # load_clip spec: "synthetic", a checkpoint path, "random", ...
     prompt: str = EVAL_TEMPLATE  # zero-shot prompt, "{category}" is replaced
+    pair_prompt: str = EVAL_PAIR_TEMPLATE  # colour + category prompt ("{colour}", "{category}")
+    room_prompt: str = EVAL_ROOM_TEMPLATE  # room type of a whole view ("{room}")
     output: str = ""  # JSON report ("" = print only)
     precision: str = "fp32"  # ClipEncoder precision ("fp32" or "bf16")
     batch_size: int = 64  # images per forward pass
@@ -413,6 +417,13 @@ class EvalConfig:
             raise TypeError(f"data must be a DataConfig, got {type(self.data).__name__}")
         if "{category}" not in self.prompt:
             raise ValueError(f"prompt must contain '{{category}}', got {self.prompt!r}")
+        if "{category}" not in self.pair_prompt or "{colour}" not in self.pair_prompt:
+            raise ValueError(
+                "pair_prompt must contain '{colour}' and '{category}', got "
+                f"{self.pair_prompt!r}"
+            )
+        if "{room}" not in self.room_prompt:
+            raise ValueError(f"room_prompt must contain '{{room}}', got {self.room_prompt!r}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
         if self.batch_size < 1:
@@ -462,6 +473,9 @@ class SampleShard:
         house: ``[n]`` int64 house seed.
         boxes: eval shards: ``[n_crops, 4]`` float32 (x0, y0, x1, y1) pixel boxes; else None.
         view_index: eval shards: ``[n_crops]`` int64 view of each box; else None.
+        colours: eval shards: ``n_crops`` colour names of the crops' objects; else None.
+        view_rooms: eval shards: ``n_views`` room types of the views (the room type covering
+            most of the view's pixels); else None.
     """
 
     images: np.ndarray
@@ -471,6 +485,8 @@ class SampleShard:
     house: np.ndarray
     boxes: np.ndarray | None = None
     view_index: np.ndarray | None = None
+    colours: list[str] | None = None
+    view_rooms: list[str] | None = None
 
     def __len__(self) -> int:
         return len(self.kind)
@@ -560,7 +576,9 @@ def render_house_samples(
     cats: list[int] = []
     boxes: list[tuple[int, ...]] = []
     view_index: list[int] = []
+    colours: list[str] = []
     eval_views: list[np.ndarray] = []
+    view_rooms: list[str] = []
     size = cfg.resolution
     cell = size // cfg.grid
     for v in range(len(positions)):
@@ -596,12 +614,14 @@ def render_house_samples(
                 boxes.append((x0, y0, x1, y1))
                 view_index.append(len(eval_views))
                 cats.append(cat_index.get(info.category, -1))
+                colours.append(info.colour)
                 captions.append("")
                 kinds.append(KIND_OBJECT)
             n_crops += 1
         if split == "eval":
             if n_crops:
                 eval_views.append(rgb)
+                view_rooms.append(_main_room(rid, room_types))
             continue
         cells = oid[: cell * cfg.grid, : cell * cfg.grid].reshape(cfg.grid, cell, cfg.grid, cell)
         cell_ids = cells.transpose(0, 2, 1, 3).reshape(cfg.grid * cfg.grid, cell * cell)
@@ -631,6 +651,8 @@ def render_house_samples(
             house=np.full(len(kinds), seed, np.int64),
             boxes=np.asarray(boxes, np.float32).reshape(-1, 4),
             view_index=np.asarray(view_index, np.int64),
+            colours=colours,
+            view_rooms=view_rooms,
         )
     return SampleShard(
         images=np.stack(images),
@@ -646,7 +668,10 @@ def _concat(shards: Sequence[SampleShard]) -> SampleShard:
         raise ValueError("shards must not be empty")
     has_boxes = shards[0].boxes is not None
     boxes = view_index = None
+    colours = view_rooms = None
     if has_boxes:
+        colours = [c for s in shards for c in (s.colours or [])]
+        view_rooms = [r for s in shards for r in (s.view_rooms or [])]
         offsets = np.cumsum([0] + [len(s.images) for s in shards[:-1]])
         boxes = np.concatenate([s.boxes for s in shards])  # type: ignore[misc]
         view_index = np.concatenate(
@@ -660,6 +685,8 @@ def _concat(shards: Sequence[SampleShard]) -> SampleShard:
         house=np.concatenate([s.house for s in shards]),
         boxes=boxes,
         view_index=view_index,
+        colours=colours,
+        view_rooms=view_rooms,
     )
 
 
@@ -679,6 +706,8 @@ def write_shard(path: str | os.PathLike, shard: SampleShard) -> Path:
     if shard.boxes is not None:
         arrays["boxes"] = shard.boxes
         arrays["view_index"] = shard.view_index  # type: ignore[assignment]
+        arrays["colours"] = np.asarray(shard.colours or [], dtype=np.str_).reshape(-1)
+        arrays["view_rooms"] = np.asarray(shard.view_rooms or [], dtype=np.str_).reshape(-1)
     with atomic_open(path, "wb") as handle:
         np.savez_compressed(handle, **arrays)
     return path
@@ -702,6 +731,8 @@ def read_shard(path: str | os.PathLike) -> SampleShard:
                 house=data["house"],
                 boxes=boxes,
                 view_index=data["view_index"] if boxes is not None else None,
+                colours=[str(c) for c in data["colours"]] if boxes is not None else None,
+                view_rooms=[str(r) for r in data["view_rooms"]] if boxes is not None else None,
             )
     except FileNotFoundError:
         raise
@@ -814,6 +845,7 @@ def _render_shard(job: tuple[DataConfig, str, str, list[int], list[str]]) -> str
 
 
 _SHARD_MEMBERS = ("images.npy", "captions.npy", "kind.npy", "category.npy", "house.npy")
+_EVAL_MEMBERS = ("boxes.npy", "view_index.npy", "colours.npy", "view_rooms.npy")
 
 
 def _shard_problem(path: Path) -> str | None:
@@ -821,7 +853,9 @@ def _shard_problem(path: Path) -> str | None:
     None. Checks every member's CRC-32, so a flipped bit anywhere is found."""
     try:
         with zipfile.ZipFile(path) as z:
-            missing = [m for m in _SHARD_MEMBERS if m not in z.namelist()]
+            names = z.namelist()
+            wanted = _SHARD_MEMBERS + (_EVAL_MEMBERS if "boxes.npy" in names else ())
+            missing = [m for m in wanted if m not in names]
             if missing:
                 return f"members {missing} are missing"
             bad = z.testzip()
@@ -1293,6 +1327,69 @@ def _prompt(template: str, category: str) -> str:
     return template.format(category=category, category_a=_article(category))
 
 
+def _fill(template: str, first: str, **values: str) -> str:
+    """``template`` with ``values`` filled in; "a {<first>}..." takes "an" before a vowel of
+    the filled-in phrase ("a photo of a {colour} {category}" -> "... an orange sofa")."""
+    text = template.format(**values)
+    lead = "a " + values[first]
+    if lead in text and values[first][:1].lower() in "aeiou":
+        text = text.replace(lead, "an " + values[first], 1)
+    return text
+
+
+def _top1(scores: torch.Tensor, labels: torch.Tensor, names: Sequence[str]) -> dict[str, Any]:
+    """Top-1 accuracy of ``scores [n, n_classes]`` against ``labels [n]``, overall and per
+    class name (classes with no sample are left out)."""
+    hit = scores.argmax(dim=-1) == labels
+    per = {
+        name: {"n": int((labels == i).sum()), "top1": float(hit[labels == i].float().mean())}
+        for i, name in enumerate(names)
+        if bool((labels == i).any())
+    }
+    return {
+        "top1": float(hit.float().mean()) if len(hit) else float("nan"),
+        "n": len(labels),
+        "n_classes": len(names),
+        "chance": 1.0 / len(names),
+        "per_class": per,
+    }
+
+
+def _colour_category_scores(
+    encoder: ClipEncoder,
+    crop_emb: torch.Tensor,
+    labels: torch.Tensor,
+    colours: Sequence[str],
+    template: str,
+) -> dict[str, Any]:
+    """Zero-shot naming of colour and category together, among every (category, colour) pair
+    the catalog allows, and of the colour alone among the colours of the true category."""
+    from hnr_taichi.world import load_catalog
+
+    catalog = load_catalog()
+    names = list(catalog.categories)
+    pairs = [(c, col) for c in names for col in catalog.categories[c].colours]
+    index = {p: i for i, p in enumerate(pairs)}
+    prompts = [_fill(template, "colour", colour=col, category=c) for c, col in pairs]
+    text = encoder.text_embeddings(prompts, normalize=True)
+    scores = crop_emb @ text.t()
+    truth = torch.tensor(
+        [index.get((names[int(k)], str(col)), -1) for k, col in zip(labels, colours, strict=True)],
+        dtype=torch.int64,
+    )
+    known = truth >= 0
+    report = _top1(scores[known], truth[known], [f"{col} {c}" for c, col in pairs])
+    report.pop("per_class")
+    # the colour alone: among the pairs of the crop's own category
+    own = torch.tensor([[p[0] == names[int(k)] for p in pairs] for k in labels[known]])
+    masked = scores[known].masked_fill(~own, float("-inf"))
+    hit = masked.argmax(dim=-1) == truth[known]
+    n_colours = own.sum(dim=-1).float()
+    report["colour_given_category_top1"] = float(hit.float().mean())
+    report["colour_given_category_chance"] = float((1.0 / n_colours).mean())
+    return report
+
+
 def evaluate_zero_shot(
     cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
 ) -> dict[str, Any]:
@@ -1324,16 +1421,19 @@ def evaluate_zero_shot(
     prompts = [_prompt(cfg.prompt, c) for c in categories]
     text = encoder.text_embeddings(prompts, normalize=True)
     images = torch.from_numpy(data.images)
-    sims = []
+    sims: list[torch.Tensor] = []
+    embs: list[torch.Tensor] = []
     chunk = 256
     for s in range(0, len(boxes), chunk):
         emb = encoder.crop_embeddings(
             images, boxes[s : s + chunk], view_index[s : s + chunk], normalize=True
         )
+        embs.append(emb)
         sims.append(emb @ text.t())
     if not sims:
         raise ValueError("the held-out set has no object crops; increase n_heldout_houses")
     scores = torch.cat(sims)
+    crop_emb = torch.cat(embs)
     top5 = scores.topk(min(5, len(categories)), dim=-1).indices
     hit1 = top5[:, 0] == labels
     hit5 = (top5 == labels[:, None]).any(dim=-1)
@@ -1342,10 +1442,34 @@ def evaluate_zero_shot(
         sel = labels == i
         if sel.any():
             per_category[name] = {"n": int(sel.sum()), "top1": float(hit1[sel].float().mean())}
+    colours = [c for c, k in zip(data.colours or [], keep.tolist(), strict=True) if k]
+    colour_category = _colour_category_scores(encoder, crop_emb, labels, colours, cfg.pair_prompt)
+    from hnr_taichi.world import ROOM_TYPES
+
+    room_names = list(ROOM_TYPES)
+    room_text = encoder.text_embeddings(
+        [_fill(cfg.room_prompt, "room", room=r) for r in room_names], normalize=True
+    )
+    view_emb = torch.cat(
+        [
+            encoder.image_embeddings(images[s : s + chunk], normalize=True)
+            for s in range(0, len(images), chunk)
+        ]
+    )
+    room_labels = torch.tensor(
+        [room_names.index(r) if r in room_names else -1 for r in (data.view_rooms or [])],
+        dtype=torch.int64,
+    )
+    known_room = room_labels >= 0
+    room = _top1((view_emb @ room_text.t())[known_room], room_labels[known_room], room_names)
+    room["prompt"] = cfg.room_prompt
+    colour_category["prompt"] = cfg.pair_prompt
     report = {
         "top1": float(hit1.float().mean()),
         "top5": float(hit5.float().mean()),
         "chance": 1.0 / len(categories),
+        "colour_category": colour_category,
+        "room": room,
         "n_crops": len(labels),
         "n_views": len(images),
         "n_houses": cfg.data.n_heldout_houses,
@@ -1366,10 +1490,12 @@ def evaluate_zero_shot(
     if cfg.output:
         _write_text_atomic(Path(cfg.output), json.dumps(report, indent=1) + "\n")
     logger.info(
-        "zero-shot top-1 %.3f top-5 %.3f on %d crops",
+        "zero-shot top-1 %.3f top-5 %.3f on %d crops; colour + category %.3f; room %.3f",
         report["top1"],
         report["top5"],
         report["n_crops"],
+        colour_category["top1"],
+        room["top1"],
     )
     return report
 

@@ -2,8 +2,9 @@
 
 Every builder returns the parts of one object in its local frame: ``x`` is the direction the
 object faces (its front is the ``x = d / 2`` face), the footprint ``[-d/2, d/2] x [-w/2, w/2]``
-is centred at the origin and ``z`` runs from 0 to ``h``. Every part stays inside that box, so
-the object's footprint, and with it navigability, is the catalog box of the house spec.
+is centred at the origin and ``z`` runs from 0 to ``h``. Every part stays inside that box to
+within 1.5 cm (a bed's headboard rises above its mattress height ``h``), so the object's
+footprint, and with it navigability, is the catalog box of the house spec.
 
 Each part carries an RGB colour. The body of an object is drawn in the object's own colour
 (the colour its captions name); the details that tell categories apart in real homes (doors
