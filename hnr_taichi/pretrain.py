@@ -78,6 +78,7 @@ class PretrainConfig:
     use_pos_embedding: bool = True  # relative positional embedding q_k (False: the ablation)
     k_neighbors: int = 4  # K nearest features per ray sample
     n_samples: int | None = None  # uniform samples per ray (None: the preset's)
+    max_samples_per_ray: int | None = None  # keep at most this many samples per ray (None: all)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast for the MLPs and transformers)
     train_seed: int = 2000  # first training house seed (houses train_seed .. + n_houses - 1)
     n_houses: int = 8  # training houses (split across ranks)
@@ -141,6 +142,15 @@ class PretrainConfig:
             or self.n_samples < 1
         ):
             raise ValueError(f"n_samples: expected None or an int >= 1, got {self.n_samples!r}")
+        if self.max_samples_per_ray is not None and (
+            isinstance(self.max_samples_per_ray, bool)
+            or not isinstance(self.max_samples_per_ray, int)
+            or self.max_samples_per_ray < 1
+        ):
+            raise ValueError(
+                "max_samples_per_ray: expected None or an int >= 1, got "
+                f"{self.max_samples_per_ray!r}"
+            )
         for name in ("node_spacing", "min_move", "max_move", "lr"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -177,6 +187,8 @@ class PretrainConfig:
         }
         if self.n_samples is not None:
             overrides["n_samples"] = self.n_samples
+        if self.max_samples_per_ray is not None:
+            overrides["max_samples_per_ray"] = self.max_samples_per_ray
         return preset(**overrides)
 
     def house_seeds(self) -> list[int]:

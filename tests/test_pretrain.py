@@ -69,11 +69,17 @@ def _assert_same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None
         ("n_candidates", 0, "n_candidates"),
         ("time_budget_min", -1.0, "time_budget_min"),
         ("lr", float("nan"), "lr"),
+        ("max_samples_per_ray", 0, "max_samples_per_ray"),
     ],
 )
 def test_config_errors_name_the_field(field, value, match):
     with pytest.raises((ValueError, TypeError), match=match):
         PretrainConfig(**{field: value})
+
+
+def test_sample_cap_reaches_the_model_config():
+    assert PretrainConfig().model_config().max_samples_per_ray is None
+    assert PretrainConfig(max_samples_per_ray=24).model_config().max_samples_per_ray == 24
 
 
 def test_training_is_deterministic_and_writes_run_files(tmp_path, encoder):
