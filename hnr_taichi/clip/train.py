@@ -1314,6 +1314,10 @@ def train(
             EvalConfig(data=cfg.data, weights=str(output), output=str(run_dir / "eval.json"))
         )
         summary["zero_shot"] = {k: report[k] for k in ("top1", "top5", "n_crops", "chance")}
+        summary["zero_shot"]["colour_category"] = {
+            k: report["colour_category"][k] for k in ("top1", "colour_given_category_top1")
+        }
+        summary["zero_shot"]["room"] = {k: report["room"][k] for k in ("top1", "n")}
     _write_text_atomic(run_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
     return summary
 
