@@ -58,3 +58,25 @@ def test_bench_model_neighbor_search_ert_and_markdown(tmp_path, capsys):
     )
     printed = capsys.readouterr().out
     assert "neighbour search" in printed and "cos(ert, exact)" in printed
+
+
+def test_bench_decision_breaks_a_decision_down(tmp_path, capsys):
+    from hnr_taichi.cli import bench_decision
+
+    out = tmp_path / "decision.json"
+    argv = ["--observed", "2", "--candidates", "1", "--depth-resolution", "4", "--repeats", "1"]
+    argv += ["--caps", "none,8", "--dtypes", "fp32", "--threads", "1", "--out", str(out)]
+    assert bench_decision.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert report["predicted_views"] == 12 and report["n_features"] == 2 * 12 * 49
+    exact, capped = report["rows"]
+    assert exact["cap"] is None and capped["cap"] == 8
+    # the exact fp32 row is the reference render itself
+    assert exact["view_cos_to_exact_fp32_min"] > 0.9999 and exact["depth_mean_abs_diff_m"] < 1e-4
+    for row in (exact, capped):
+        assert row["ms_per_decision"] > 0
+        assert {"mlp", "knn", "rgbd/mlp", "rgbd/knn", "pano_encoder", "waypoints"} <= set(
+            row["stages_ms"]
+        )
+    assert "ms per decision" in capsys.readouterr().out
+    assert bench_decision.main(["--caps", "zero"]) == 2

@@ -514,10 +514,17 @@ def main(argv: list[str] | None = None) -> int:
 
         args_in.remove("--model")
         return model_main(args_in)
+    if "--decision" in args_in:
+        # seconds per HNR-lookahead decision with its per-stage breakdown
+        from hnr_taichi.cli.bench_decision import main as decision_main
+
+        args_in.remove("--decision")
+        return decision_main(args_in)
     parser = argparse.ArgumentParser(
         prog="hnr-bench",
         description=__doc__.splitlines()[0],
-        epilog="hnr-bench --model [options] benchmarks the HNR renderer (see --model --help).",
+        epilog="hnr-bench --model [options] benchmarks the HNR renderer (see --model --help); "
+        "hnr-bench --decision [options] one HNR-lookahead decision (see --decision --help).",
     )
     parser.add_argument(
         "--quick", action="store_true", help="small sizes, few repeats (about a minute)"

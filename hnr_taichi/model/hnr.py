@@ -319,6 +319,7 @@ class HNR(nn.Module):
         *,
         depth_resolution: int | None = None,
         rgb_cloud: RGBPointCloud | PreparedRGBCloud | None = None,
+        timer: StageTimer | None = None,
     ) -> PanoramaRender:
         """Predict the 12-view panoramas at ``n_cand`` candidate locations in one batch.
 
@@ -332,6 +333,8 @@ class HNR(nn.Module):
                 depth for the waypoint predictor in navigation.
             rgb_cloud: the observed RGB points for the RGB-D branch (as in pre-training;
                 None renders from the features alone, which pre-training never did).
+            timer: optional :class:`StageTimer`: the feature branch's stages, ``pano_encoder``
+                and the RGB-D branch's stages (prefixed ``rgbd/``).
         """
         cfg = self.cfg
         p = torch.as_tensor(positions, dtype=torch.float64)
@@ -345,10 +348,12 @@ class HNR(nn.Module):
             raise ValueError(f"depth_resolution: expected None or a positive int, got {r!r}")
         poses = geometry.panorama_poses(p, h, n_views=cfg.n_pano_views)  # [n_cand, 12, 4, 4]
         n_cand, n_v = poses.shape[:2]
-        pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
-        out = self.render(pc, poses.reshape(-1, 4, 4))
+        with stage(timer, "prepare"):
+            pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
+        out = self.render(pc, poses.reshape(-1, 4, 4), timer=timer)
         views = out.views.reshape(n_cand, n_v, -1)
-        encoded = self.encode_panorama(views)
+        with stage(timer, "pano_encoder"):
+            encoded = self.encode_panorama(views)
         g = cfg.grid_size
         if depth_resolution is None:
             depth = out.depth.reshape(n_cand, n_v, g, g)
@@ -358,6 +363,7 @@ class HNR(nn.Module):
                 rgb_cloud,
                 poses.reshape(-1, 4, 4),
                 resolution=depth_resolution,
+                timer=None if timer is None else timer.prefixed("rgbd/"),
             )
             depth = rgbd.depth.reshape(n_cand, n_v, depth_resolution, depth_resolution)
         return PanoramaRender(

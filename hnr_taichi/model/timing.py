@@ -22,6 +22,15 @@ class StageTimer:
     def __init__(self, cuda: bool = False):
         self.seconds: dict[str, float] = defaultdict(float)
         self.cuda = cuda
+        self.prefix = ""
+
+    def prefixed(self, prefix: str) -> StageTimer:
+        """A timer that adds to the same totals under ``prefix + stage`` (a sub-renderer's
+        stages beside the caller's: ``timer.prefixed("rgbd/")``)."""
+        child = StageTimer(self.cuda)
+        child.seconds = self.seconds
+        child.prefix = self.prefix + prefix
+        return child
 
     @contextlib.contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
@@ -33,7 +42,7 @@ class StageTimer:
         finally:
             if self.cuda:
                 torch.cuda.synchronize()
-            self.seconds[stage] += time.perf_counter() - t0
+            self.seconds[self.prefix + stage] += time.perf_counter() - t0
 
 
 @contextlib.contextmanager
