@@ -203,6 +203,15 @@ class _RecordingPredictor(WaypointPredictor):
         return super().predict(depth, **kw)
 
 
+class _FarPredictor(_RecordingPredictor):
+    """As `_RecordingPredictor`, but every waypoint it finds is moved 2 m out (a random
+    predictor's peaks may all lie within the 0.5 m that lookahead nodes must keep away)."""
+
+    def predict(self, depth, **kw):
+        found = super().predict(depth, **kw)
+        return found._replace(distances=torch.full_like(found.distances, 2.0))
+
+
 def test_hnr_lookahead_waypoints_on_rgbd_depth(world, clip, episode):
     """With the predictor, the HNR variant's lookahead waypoints come from the RGB-D branch's
     depth of the predicted views (``lookahead_depth_resolution``), upsampled to
@@ -211,7 +220,7 @@ def test_hnr_lookahead_waypoints_on_rgbd_depth(world, clip, episode):
 
     torch.manual_seed(0)
     hnr = HNR(HNRConfig.small(n_samples=16, mlp_layers=1, view_layers=1)).eval()
-    wp = _RecordingPredictor()
+    wp = _FarPredictor()
     calls = []
     real = hnr.render_panoramas
 

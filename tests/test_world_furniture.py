@@ -89,3 +89,26 @@ def test_cache_key_carries_the_mesh_version(tmp_path):
     b = World.from_spec(generate_house(5, 3)).mesh
     assert a.n_faces == b.n_faces
     np.testing.assert_allclose(np.sort(a.vertices, axis=0), np.sort(b.vertices, axis=0), atol=1e-5)
+
+
+def test_mesh_version_1_is_kept_for_older_specs():
+    import dataclasses
+
+    spec = generate_house(7, 3)
+    assert spec.mesh_version == MESH_VERSION == 2
+    old = dataclasses.replace(spec, mesh_version=1)
+    # a spec file without the field was written against version 1
+    data = spec.to_dict()
+    del data["mesh_version"]
+    assert type(spec).from_dict(data).mesh_version == 1
+    a, b = World.from_spec(spec).mesh, World.from_spec(old).mesh
+    assert a.n_faces > b.n_faces  # version 2 furniture has its parts
+    # version 1 builds every cabinet-like category as one box with a front panel
+    parts = furniture_parts("washing_machine", 0.6, 0.6, 0.9, (1, 2, 3), version=1)
+    assert len(parts) == 2 and np.array_equal(parts[0][1], (1, 2, 3))
+    with pytest.raises(ValueError, match="version"):
+        furniture_parts("box", 1.0, 1.0, 1.0, (1, 2, 3), version=3)
+    with pytest.raises(ValueError, match="mesh_version"):
+        from hnr_taichi.world.houses import validate_spec
+
+        validate_spec(dataclasses.replace(spec, mesh_version=9))

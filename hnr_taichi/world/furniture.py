@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-__all__ = ["FURNITURE_SHAPES", "furniture_parts"]
+__all__ = ["FURNITURE_SHAPES", "MESH_VERSIONS", "furniture_parts"]
 
 Part = tuple[trimesh.Trimesh, np.ndarray]
 
@@ -659,15 +659,154 @@ _BUILDERS: dict[str, Callable[[float, float, float, np.ndarray], list[Part]]] = 
 FURNITURE_SHAPES: tuple[str, ...] = tuple(_BUILDERS)
 
 
-def furniture_parts(shape: str, d: float, w: float, h: float, rgb: Any) -> list[Part]:
+MESH_VERSIONS = (1, 2)
+# version 1 built every shape that version 2 added with one of its own generic shapes
+_V1_SHAPES = {
+    **{s: "box" for s in ("nightstand", "wardrobe", "dresser", "cabinet", "tv_stand")},
+    **{s: "box" for s in ("shoe_rack", "counter", "island", "refrigerator", "stove")},
+    **{s: "box" for s in ("sink", "washing_machine", "piano")},
+    **{s: "table" for s in ("coffee_table", "side_table", "desk", "bench")},
+    "office_chair": "chair",
+    "trash_can": "cylinder",
+}
+
+
+def furniture_parts(
+    shape: str, d: float, w: float, h: float, rgb: Any, version: int = 2
+) -> list[Part]:
     """Parts of one object of catalog shape ``shape`` and size ``(d, w, h)`` (depth along its
     facing direction, width, height; metres) in its local frame, each with an RGB colour.
 
+    ``version`` is the house spec's ``mesh_version``: 2 (the default) builds each category's
+    own furniture, 1 the generic boxes of the first version (for data made against it).
+
     Raises:
-        ValueError: ``shape`` is not one of :data:`FURNITURE_SHAPES`.
+        ValueError: ``shape`` is not one of :data:`FURNITURE_SHAPES`, or ``version`` is not
+            one of :data:`MESH_VERSIONS`.
     """
-    try:
-        build = _BUILDERS[shape]
-    except KeyError:
-        raise ValueError(f"shape: expected one of {FURNITURE_SHAPES}, got {shape!r}") from None
-    return build(float(d), float(w), float(h), np.asarray(rgb, np.uint8)[:3])
+    if shape not in _BUILDERS:
+        raise ValueError(f"shape: expected one of {FURNITURE_SHAPES}, got {shape!r}")
+    if version not in MESH_VERSIONS:
+        raise ValueError(f"version: expected one of {MESH_VERSIONS}, got {version!r}")
+    c = np.asarray(rgb, np.uint8)[:3]
+    if version == 1:
+        return _parts_v1(_V1_SHAPES.get(shape, shape), float(d), float(w), float(h), c)
+    return _BUILDERS[shape](float(d), float(w), float(h), c)
+
+
+def _parts_v1(shape: str, d: float, w: float, h: float, rgb: Any) -> list[Part]:
+    """The meshes of ``MESH_VERSION`` 1 (kept verbatim so that data made against them, such as
+    the shipped val_unseen episodes, rebuild the same worlds): boxes with a lighter front
+    panel for every cabinet-like category, one table, chair and sofa for all."""
+    c = np.asarray(rgb, np.uint8)
+    dark, light = shade(c, 0.6), shade(c, 1.25)
+    if shape == "table":
+        top = 0.04
+        leg = min(0.06, 0.2 * min(d, w))
+        parts = [(_box((d, w, top), (0, 0, h - top / 2)), c)]
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                parts.append(
+                    (
+                        _box(
+                            (leg, leg, h - top),
+                            (sx * (d - leg) / 2, sy * (w - leg) / 2, (h - top) / 2),
+                        ),
+                        dark,
+                    )
+                )
+        return parts
+    if shape == "chair":
+        seat = 0.45
+        leg = 0.04
+        parts = [
+            (_box((d, w, 0.05), (0, 0, seat)), c),
+            (_box((0.05, w, h - seat), (-d / 2 + 0.025, 0, (seat + h) / 2)), c),
+        ]
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                parts.append(
+                    (
+                        _box((leg, leg, seat), (sx * (d - leg) / 2, sy * (w - leg) / 2, seat / 2)),
+                        dark,
+                    )
+                )
+        return parts
+    if shape == "sofa":
+        base = 0.42
+        arm = min(0.15, 0.15 * w)
+        return [
+            (_box((d, w, base), (0, 0, base / 2)), c),
+            (_box((0.2, w, h - base), (-d / 2 + 0.1, 0, (base + h) / 2)), dark),
+            (_box((d, arm, 0.2), (0, w / 2 - arm / 2, base + 0.1)), dark),
+            (_box((d, arm, 0.2), (0, -w / 2 + arm / 2, base + 0.1)), dark),
+        ]
+    if shape == "bed":
+        frame = 0.3
+        return [
+            (_box((d, w, frame), (0, 0, frame / 2)), shade((120, 75, 40), 1.0)),
+            (_box((d - 0.1, w - 0.06, h - frame), (0.05, 0, (frame + h) / 2)), c),
+            (_box((0.08, w, 1.0), (-d / 2 + 0.04, 0, 0.5)), shade((120, 75, 40), 0.8)),
+            (_box((0.35, w * 0.7, 0.1), (-d / 2 + 0.3, 0, h + 0.05)), shade((235, 235, 230), 1.0)),
+        ]
+    if shape == "shelf":
+        parts = [
+            (_box((d, 0.03, h), (0, w / 2 - 0.015, h / 2)), c),
+            (_box((d, 0.03, h), (0, -w / 2 + 0.015, h / 2)), c),
+            (_box((0.02, w, h), (-d / 2 + 0.01, 0, h / 2)), dark),
+        ]
+        n = max(3, int(h / 0.4))
+        for k in range(n + 1):
+            z = min(h - 0.015, 0.015 + k * (h - 0.03) / n)
+            parts.append((_box((d, w, 0.03), (0, 0, z)), c))
+        return parts
+    if shape == "tub":
+        wall = 0.08
+        return [
+            (_box((d, w, 0.1), (0, 0, 0.05)), c),
+            (_box((wall, w, h), (d / 2 - wall / 2, 0, h / 2)), c),
+            (_box((wall, w, h), (-d / 2 + wall / 2, 0, h / 2)), c),
+            (_box((d, wall, h), (0, w / 2 - wall / 2, h / 2)), light),
+            (_box((d, wall, h), (0, -w / 2 + wall / 2, h / 2)), light),
+        ]
+    if shape == "toilet":
+        return [
+            (_box((0.2, w, h), (-d / 2 + 0.1, 0, h / 2)), c),
+            (_cyl(min(w, d - 0.2) / 2, 0.42, (0.1, 0, 0.21)), light),
+        ]
+    if shape == "plant":
+        pot_h = 0.3 * h
+        r = min(d, w) / 2
+        return [
+            (_cyl(r * 0.6, pot_h, (0, 0, pot_h / 2)), shade((170, 90, 50), 1.0)),
+            (
+                trimesh.creation.icosphere(
+                    subdivisions=1, radius=min(r, 0.35 * h)
+                ).apply_translation((0, 0, pot_h + (h - pot_h) / 2)),
+                c,
+            ),
+        ]
+    if shape == "lamp":
+        r = min(d, w) / 2
+        return [
+            (_cyl(r * 0.6, 0.04, (0, 0, 0.02)), dark),
+            (_cyl(0.02, h - 0.3, (0, 0, (h - 0.3) / 2)), dark),
+            (
+                trimesh.creation.cone(radius=r, height=0.3, sections=12).apply_translation(
+                    (0, 0, h - 0.3)
+                ),
+                c,
+            ),
+        ]
+    if shape == "cylinder":
+        return [(_cyl(min(d, w) / 2, h, (0, 0, h / 2)), c)]
+    if shape == "tv":
+        return [
+            (_box((0.06, w, h * 0.8), (0, 0, h * 0.2 + h * 0.4)), shade((20, 20, 25), 1.0)),
+            (_box((d, 0.3, h * 0.2), (0, 0, h * 0.1)), c),
+        ]
+    # box
+    return [
+        (_box((d, w, h), (0, 0, h / 2)), c),
+        (_box((0.01, w * 0.9, h * 0.8), (d / 2 + 0.005, 0, h * 0.5)), light),
+    ]

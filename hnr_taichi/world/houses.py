@@ -24,7 +24,7 @@ import trimesh
 from scipy import ndimage
 
 from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
-from hnr_taichi.world.furniture import furniture_parts
+from hnr_taichi.world.furniture import MESH_VERSIONS, furniture_parts
 from hnr_taichi.world.mesh import MeshData
 
 from ..files import atomic_write_bytes, atomic_write_json, file_sha256
@@ -47,8 +47,10 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 SPEC_VERSION = 1
-# Version of the meshes built from a spec (furniture parts): part of the house cache's key, so a
-# cached .glb of older meshes is never used. 2: per-category furniture (doors, drawers, basins).
+# Version of the meshes built from a spec (furniture parts), recorded in every new spec as
+# ``mesh_version`` and part of the house cache's key, so a cached .glb of other meshes is never
+# used. 1: generic boxes; 2: per-category furniture (doors, drawers, basins). A spec file
+# without the field was written against version 1 and rebuilds version 1's meshes.
 MESH_VERSION = 2
 WALL_HEIGHT = 2.6
 WALL_THICKNESS = 0.1
@@ -127,6 +129,7 @@ class HouseSpec:
     wall_thickness: float = WALL_THICKNESS
     version: int = SPEC_VERSION
     meta: dict[str, Any] = field(default_factory=dict)
+    mesh_version: int = MESH_VERSION  # furniture meshes (hnr_taichi.world.furniture)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -143,6 +146,7 @@ class HouseSpec:
                 wall_thickness=float(data.get("wall_thickness", WALL_THICKNESS)),
                 version=int(data.get("version", SPEC_VERSION)),
                 meta=dict(data.get("meta", {})),
+                mesh_version=int(data.get("mesh_version", 1)),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"spec: expected a house spec dictionary, got error {exc}") from exc
@@ -501,7 +505,7 @@ def build_house_mesh(spec: HouseSpec, catalog: Catalog | None = None) -> trimesh
     for obj in spec.objects:
         cat = catalog.categories[obj.category]
         d, w, hh = obj.size
-        parts = furniture_parts(cat.shape, d, w, hh, obj.rgb)
+        parts = furniture_parts(cat.shape, d, w, hh, obj.rgb, version=spec.mesh_version)
         m = _coloured(parts)
         tf = trimesh.transformations.rotation_matrix(obj.yaw, (0, 0, 1))
         tf[:3, 3] = [obj.position[0], obj.position[1], obj.position[2]]
@@ -552,6 +556,10 @@ def validate_spec(spec: HouseSpec, catalog: Catalog | None = None) -> None:
     if not isinstance(spec, HouseSpec):
         raise TypeError(f"spec: expected a HouseSpec, got {type(spec).__name__}")
     catalog = catalog or load_catalog()
+    if spec.mesh_version not in MESH_VERSIONS:
+        raise ValueError(
+            f"spec.mesh_version: expected one of {MESH_VERSIONS}, got {spec.mesh_version!r}"
+        )
     if not (2 <= len(spec.rooms) <= 8):
         raise ValueError(f"spec.rooms: expected 2 to 8 rooms, got {len(spec.rooms)}")
     rooms = {}
@@ -904,4 +912,6 @@ def _cache_problem(glb: Path, js: Path, digests: Path, seed: int, n_rooms: int) 
         or len(spec.get("rooms", ())) != n_rooms
     ):
         return f"{js.name} is not the spec of house seed {seed} with {n_rooms} rooms"
+    if spec.get("mesh_version", 1) != MESH_VERSION:
+        return f"{js.name} records mesh version {spec.get('mesh_version', 1)}, not {MESH_VERSION}"
     return None
