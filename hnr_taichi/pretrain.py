@@ -78,7 +78,8 @@ class PretrainConfig:
     use_pos_embedding: bool = True  # relative positional embedding q_k (False: the ablation)
     k_neighbors: int = 4  # K nearest features per ray sample
     n_samples: int | None = None  # uniform samples per ray (None: the preset's)
-    max_samples_per_ray: int | None = None  # keep at most this many samples per ray (None: all)
+    max_samples_per_ray: int | None = None  # keep the first this many samples per ray (None: all)
+    densest_per_ray: int | None = None  # keep the densest this many samples per ray (None: all)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast for the MLPs and transformers)
     train_seed: int = 2000  # first training house seed (houses train_seed .. + n_houses - 1)
     n_houses: int = 8  # training houses (split across ranks)
@@ -142,15 +143,12 @@ class PretrainConfig:
             or self.n_samples < 1
         ):
             raise ValueError(f"n_samples: expected None or an int >= 1, got {self.n_samples!r}")
-        if self.max_samples_per_ray is not None and (
-            isinstance(self.max_samples_per_ray, bool)
-            or not isinstance(self.max_samples_per_ray, int)
-            or self.max_samples_per_ray < 1
-        ):
-            raise ValueError(
-                "max_samples_per_ray: expected None or an int >= 1, got "
-                f"{self.max_samples_per_ray!r}"
-            )
+        for name in ("max_samples_per_ray", "densest_per_ray"):
+            value = getattr(self, name)
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int) or value < 1
+            ):
+                raise ValueError(f"{name}: expected None or an int >= 1, got {value!r}")
         for name in ("node_spacing", "min_move", "max_move", "lr"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -189,6 +187,8 @@ class PretrainConfig:
             overrides["n_samples"] = self.n_samples
         if self.max_samples_per_ray is not None:
             overrides["max_samples_per_ray"] = self.max_samples_per_ray
+        if self.densest_per_ray is not None:
+            overrides["densest_per_ray"] = self.densest_per_ray
         return preset(**overrides)
 
     def house_seeds(self) -> list[int]:

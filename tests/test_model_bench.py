@@ -65,15 +65,18 @@ def test_bench_decision_breaks_a_decision_down(tmp_path, capsys):
 
     out = tmp_path / "decision.json"
     argv = ["--observed", "2", "--candidates", "1", "--depth-resolution", "4", "--repeats", "1"]
-    argv += ["--caps", "none,8", "--dtypes", "fp32", "--threads", "1", "--out", str(out)]
+    argv += ["--caps", "none,8", "--densest", "4", "--dtypes", "fp32", "--threads", "1"]
+    argv += ["--out", str(out)]
     assert bench_decision.main(argv) == 0
     report = json.loads(out.read_text())
     assert report["predicted_views"] == 12 and report["n_features"] == 2 * 12 * 49
-    exact, capped = report["rows"]
-    assert exact["cap"] is None and capped["cap"] == 8
+    exact, capped, densest = report["rows"]
+    assert exact["cap"] is None and capped["cap"] == 8 and capped["selection"] == "first"
+    assert densest["cap"] == 4 and densest["selection"] == "densest"
     # the exact fp32 row is the reference render itself
     assert exact["view_cos_to_exact_fp32_min"] > 0.9999 and exact["depth_mean_abs_diff_m"] < 1e-4
-    for row in (exact, capped):
+    assert "rgbd/select" in densest["stages_ms"]
+    for row in (exact, capped, densest):
         assert row["ms_per_decision"] > 0
         assert {"mlp", "knn", "rgbd/mlp", "rgbd/knn", "pano_encoder", "waypoints"} <= set(
             row["stages_ms"]

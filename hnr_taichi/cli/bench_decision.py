@@ -10,9 +10,11 @@ compositing, view encoder), the panorama encoder, their depth from the RGB-D bra
 ``--depth-resolution`` per view (stages prefixed ``rgbd/``), the bilinear upsampling to 64 x 64
 and the waypoint predictor on it (the lookahead nodes).
 
-One row per (sample cap, dtype): ``none`` is the exact render, an int caps the kept samples per
-ray in both branches. A cap changes what is computed, so it only counts for a model trained
-with it (``hnr-pretrain --max-samples-per-ray``); the rows report the cosine similarity of the
+One row per (sample selection, dtype): ``--caps none`` is the exact render; ``--caps C`` keeps
+the first C kept samples of each ray and ``--densest C`` the C densest (the authors' density
+proxy, 1 / sum of neighbour distances), in both branches. A selection changes what is
+computed, so it only counts for a model trained with it (``hnr-pretrain --max-samples-per-ray``
+or ``--densest-per-ray``); the rows report the cosine similarity of the
 predicted views and the mean depth difference to the exact fp32 render, the check for pure
 optimisations (cosine >= 0.999). Timings on a shared machine are noisy: compare ratios within
 one run. JSON rows are written atomically.
@@ -155,7 +157,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--observed", type=int, default=5, help="panoramas observed so far")
     parser.add_argument("--candidates", type=int, default=4, help="candidates per decision")
     parser.add_argument("--depth-resolution", type=int, default=12, help="RGB-D side per view")
-    parser.add_argument("--caps", default="none,16,8", help="comma list: none or samples per ray")
+    parser.add_argument(
+        "--caps", default="none,16,8", help="comma list: none or the first samples kept per ray"
+    )
+    parser.add_argument(
+        "--densest",
+        default="16,8",
+        help="comma list (or ''): the densest samples kept per ray (density-proxy ranking)",
+    )
     parser.add_argument("--dtypes", default="fp32,bf16", help="comma list: fp32, bf16")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
@@ -163,7 +172,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_decision.json"))
     try:
         args = parser.parse_args(args_in)
-        caps = _parse_caps(args.caps)
+        caps = [("first", c) for c in _parse_caps(args.caps)]
+        if args.densest.strip():
+            caps += [("densest", c) for c in _parse_caps(args.densest) if c is not None]
         dtypes = [d for d in args.dtypes.split(",") if d]
         bad = [d for d in dtypes if d not in ("fp32", "bf16")]
         if bad or not dtypes:
@@ -204,16 +215,21 @@ def main(argv: list[str] | None = None) -> int:
         print("hnr-bench --decision: this CPU has no bf16 matrix units; bf16 rows skipped")
         dtypes = [d for d in dtypes if d != "bf16"] or ["fp32"]
 
-    def model_for(cap: int | None, dtype: str) -> HNR:
+    def model_for(rule: str, cap: int | None, dtype: str) -> HNR:
         m = HNR.load(ckpt).eval()
-        m.cfg = dataclasses.replace(m.cfg, max_samples_per_ray=cap, precision=dtype)
+        first, densest = (cap, None) if rule == "first" else (None, cap)
+        m.cfg = dataclasses.replace(
+            m.cfg, max_samples_per_ray=first, densest_per_ray=densest, precision=dtype
+        )
         return m
 
-    reference = _decision(model_for(None, "fp32"), waypoints, state, args.depth_resolution, None)
+    reference = _decision(
+        model_for("first", None, "fp32"), waypoints, state, args.depth_resolution, None
+    )
     rows = []
-    for cap in caps:
+    for rule, cap in caps:
         for dtype in dtypes:
-            model = model_for(cap, dtype)
+            model = model_for(rule, cap, dtype)
             _decision(model, waypoints, state, args.depth_resolution, None)  # warm-up / compile
             totals, timers = [], []
             for _ in range(args.repeats):
@@ -226,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             cos = F.cosine_similarity(out["views"], reference["views"], dim=-1)
             row = {
                 "cap": cap,
+                "selection": "all" if cap is None else rule,
                 "dtype": dtype,
                 "ms_per_decision": 1e3 * statistics.median(totals),
                 "ms_min": 1e3 * min(totals),
@@ -240,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             cos_min = row["view_cos_to_exact_fp32_min"]
             print(
-                f"cap {str(cap):>4} {dtype}: {row['ms_per_decision']:8.1f} ms per decision "
+                f"{row['selection']:>7} {str(cap):>4} {dtype}: "
+                f"{row['ms_per_decision']:8.1f} ms per decision "
                 f"(min {row['ms_min']:.1f}); view cos to exact {cos_min:.4f} min; "
                 f"depth diff {row['depth_mean_abs_diff_m']:.3f} m"
             )

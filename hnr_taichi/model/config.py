@@ -51,6 +51,9 @@ class HNRConfig:
     near: float = 0.0  # start of the sampled ray segment, metres from the camera
     far: float = 10.0  # end of the sampled ray segment, metres from the camera
     max_samples_per_ray: int | None = None  # keep at most this many samples per ray (authors: 8)
+    # keep the this many densest samples of each ray, ranked by the authors' density proxy
+    # 1 / (sum of the K neighbour distances), before MLP_feature and MLP_rgbd (None = all)
+    densest_per_ray: int | None = None
     mlp_width: int = 512  # width of MLP_feature after its 2048 -> width input layer
     mlp_layers: int = 8  # hidden ReLU layers of MLP_feature
     view_dim: int = 512  # d_model of the view and panorama encoders (projected from/to D)
@@ -100,6 +103,8 @@ class HNRConfig:
             raise ValueError(f"rgb_neighbors: expected at most 64, got {self.rgb_neighbors}")
         if self.max_samples_per_ray is not None:
             _int("max_samples_per_ray", self.max_samples_per_ray)
+        if self.densest_per_ray is not None:
+            _int("densest_per_ray", self.densest_per_ray)
         _float("hfov_deg", self.hfov_deg)
         if not self.hfov_deg < 180.0:
             raise ValueError(f"hfov_deg: expected a value in (0, 180), got {self.hfov_deg!r}")

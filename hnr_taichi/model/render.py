@@ -13,7 +13,15 @@ from typing import NamedTuple
 import torch
 
 from ..feature_cloud import FeatureCloud, RGBPointCloud
-from ..ops import HashGrid, RaySamples, build_hash_grid, composite, radius_knn, sample_rays
+from ..ops import (
+    HashGrid,
+    Neighbors,
+    RaySamples,
+    build_hash_grid,
+    composite,
+    radius_knn,
+    sample_rays,
+)
 from .config import HNRConfig
 from .embedding import NeighborEncoder, gather_neighbors, ray_headings, relative_encoding
 from .fused import fused_input_layer, fused_tables
@@ -29,6 +37,7 @@ __all__ = [
     "render_feature_rays",
     "render_rgbd_rays",
     "sample_feature_rays",
+    "select_densest",
 ]
 
 logger = logging.getLogger(__name__)
@@ -209,8 +218,59 @@ def _sample(
     samples = _sample_rays(cloud, origins, directions, cfg, max_per_ray, timer)
     with stage(timer, "knn"):
         nb = radius_knn(cloud.grid, samples.positions, cfg.k_neighbors, cfg.knn_radius)
+    if cfg.densest_per_ray is not None:
+        with stage(timer, "select"):
+            samples, nb = select_densest(samples, nb, cfg.densest_per_ray)
     headings = ray_headings(directions)[samples.ray_indices]
     return samples, nb, headings
+
+
+def density_proxy(nb: Neighbors) -> torch.Tensor:
+    """The authors' density proxy of ray samples, ``[n_samples]``: 1 / (sum of the distances to
+    the found neighbours); 0 for a sample with no neighbour."""
+    dist = torch.where(
+        nb.counts[:, None] > torch.arange(nb.dist.shape[1], device=nb.dist.device),
+        nb.dist,
+        torch.zeros((), dtype=nb.dist.dtype, device=nb.dist.device),
+    )
+    total = dist.sum(dim=1)
+    proxy = 1.0 / total.clamp_min(torch.finfo(total.dtype).tiny)
+    return torch.where(nb.counts > 0, proxy, torch.zeros_like(proxy))
+
+
+def select_densest(samples: RaySamples, nb: Neighbors, keep: int) -> tuple[RaySamples, Neighbors]:
+    """At most ``keep`` samples per ray: those of highest :func:`density_proxy` (ties: the
+    nearer sample), in their order along the ray, with their neighbours.
+
+    The authors' sparse sampling keeps 8 points per ray ranked this way; unlike a cap on the
+    first kept samples (``max_per_ray``), the kept samples stay near the features wherever they
+    lie along the ray. Exact for rays with at most ``keep`` samples. Not differentiable w.r.t.
+    the choice (it is an index selection).
+    """
+    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+        raise ValueError(f"keep: expected an int >= 1, got {keep!r}")
+    n = samples.t.shape[0]
+    device = samples.t.device
+    if n == 0:
+        return samples, nb
+    proxy = density_proxy(nb)
+    by_proxy = torch.argsort(-proxy, stable=True)  # densest first; ties: lower index (nearer)
+    order = by_proxy[torch.argsort(samples.ray_indices[by_proxy], stable=True)]
+    per_ray = torch.bincount(samples.ray_indices, minlength=samples.n_rays)
+    start = torch.cumsum(per_ray, 0) - per_ray
+    rank = torch.arange(n, device=device) - start[samples.ray_indices[order]]
+    mask = torch.zeros(n, dtype=torch.bool, device=device)
+    mask[order[rank < keep]] = True
+    if bool(mask.all()):
+        return samples, nb
+    kept = RaySamples(
+        samples.ray_indices[mask],
+        samples.t[mask],
+        samples.delta[mask],
+        samples.positions[mask],
+        samples.n_rays,
+    )
+    return kept, Neighbors(nb.idx[mask], nb.dist[mask], nb.counts[mask])
 
 
 def sample_feature_rays(
@@ -380,6 +440,12 @@ def render_feature_rays(
     dtype = cloud.positions.dtype
     device = cloud.positions.device
     if early_termination is not None:
+        if cfg.densest_per_ray is not None:
+            raise ValueError(
+                "early_termination: expected None with cfg.densest_per_ray set (the densest "
+                "samples are chosen after the neighbour search of every sample), got "
+                f"{early_termination!r} with densest_per_ray={cfg.densest_per_ray}"
+            )
         _check_inference_only(cloud, encoder, mlp)
         samples = _sample_rays(cloud, origins, directions, cfg, max_per_ray, timer)
     else:
