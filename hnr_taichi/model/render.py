@@ -253,14 +253,21 @@ def select_densest(samples: RaySamples, nb: Neighbors, keep: int) -> tuple[RaySa
     device = samples.t.device
     if n == 0:
         return samples, nb
-    proxy = density_proxy(nb)
-    by_proxy = torch.argsort(-proxy, stable=True)  # densest first; ties: lower index (nearer)
-    order = by_proxy[torch.argsort(samples.ray_indices[by_proxy], stable=True)]
     per_ray = torch.bincount(samples.ray_indices, minlength=samples.n_rays)
+    most = int(per_ray.max())
+    if most <= keep:
+        return samples, nb
+    # one row per ray of its samples' proxies (-inf padding), sorted stably: ties keep the
+    # nearer sample first
     start = torch.cumsum(per_ray, 0) - per_ray
-    rank = torch.arange(n, device=device) - start[samples.ray_indices[order]]
-    mask = torch.zeros(n, dtype=torch.bool, device=device)
-    mask[order[rank < keep]] = True
+    slot = torch.arange(n, device=device) - start[samples.ray_indices]
+    proxy = density_proxy(nb)
+    rows = torch.full((samples.n_rays, most), float("-inf"), dtype=proxy.dtype, device=device)
+    rows[samples.ray_indices, slot] = proxy
+    order = torch.sort(rows, dim=1, descending=True, stable=True).indices[:, :keep]
+    chosen = torch.zeros(samples.n_rays, most, dtype=torch.bool, device=device)
+    chosen.scatter_(1, order, True)
+    mask = chosen[samples.ray_indices, slot]
     if bool(mask.all()):
         return samples, nb
     kept = RaySamples(
