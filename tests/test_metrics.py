@@ -204,3 +204,84 @@ def test_precomputed_goal_distances_are_used():
     assert m.ne == 0.5 and m.sr == 1.0
     with pytest.raises(ValueError, match="goal_distances"):
         M.episode_metrics("g", path, path, path[-1], euclid, goal_distances=given_d[:3])
+
+
+# --------------------------------------------------------------------------------------------
+# Path (cluster) bootstrap
+# --------------------------------------------------------------------------------------------
+
+
+def _metrics(eid: str, sr: float) -> M.EpisodeMetrics:
+    return M.EpisodeMetrics(eid, 1.0, 0.0 if sr else 5.0, sr, sr, sr, 0.5, 0.5 * sr)
+
+
+def test_path_bootstrap_of_identical_paths_has_zero_width():
+    """Every path: one paraphrase succeeds, two fail. Each path's mean is 1/3, so every
+    resample of paths has mean 1/3; resampling episodes does not see that."""
+    results = [_metrics(str(k), float(k % 3 == 0)) for k in range(60)]
+    paths = {str(k): ("house", k // 3) for k in range(60)}
+    by_path = M.aggregate(results, n_bootstrap=400, paths=paths)
+    assert by_path.bootstrap_unit == "path" and by_path.n_paths == 20
+    assert by_path.ci["sr"] == (pytest.approx(1 / 3, abs=1e-12), pytest.approx(1 / 3, abs=1e-12))
+    by_episode = M.aggregate(results, n_bootstrap=400)
+    assert by_episode.bootstrap_unit == "episode" and by_episode.n_paths is None
+    assert by_episode.ci["sr"][1] - by_episode.ci["sr"][0] > 0.1
+    assert by_path.mean == by_episode.mean
+    d = by_path.as_dict()
+    assert (d["bootstrap_unit"], d["n_paths"]) == ("path", 20)
+
+
+def test_path_bootstrap_matches_the_normal_approximation_over_paths():
+    """80 paths x 3 paraphrases sharing their 0/1 outcome, 24 successful paths: the path
+    bootstrap's 95 % interval is close to p +- 1.96 sqrt(p (1 - p) / n_paths); the episode
+    bootstrap's to the same with 240 episodes, sqrt(3) narrower."""
+    n_paths, p = 80, 24 / 80
+    results = [_metrics(f"{k}.{j}", float(k < 24)) for k in range(n_paths) for j in range(3)]
+    paths = {f"{k}.{j}": k for k in range(n_paths) for j in range(3)}
+    by_path = M.aggregate(results, n_bootstrap=4000, seed=0, paths=paths)
+    by_episode = M.aggregate(results, n_bootstrap=4000, seed=0)
+    half = 1.959964 * math.sqrt(p * (1 - p) / n_paths)  # 0.100
+    lo, hi = by_path.ci["sr"]
+    assert lo == pytest.approx(p - half, abs=0.015) and hi == pytest.approx(p + half, abs=0.015)
+    elo, ehi = by_episode.ci["sr"]
+    assert ehi - elo == pytest.approx(2 * half / math.sqrt(3), abs=0.02)
+    assert (hi - lo) / (ehi - elo) == pytest.approx(math.sqrt(3), rel=0.15)
+
+
+def test_path_bootstrap_equals_a_brute_force_loop():
+    """Unequal path sizes: each resample's mean is over all episodes of the drawn paths."""
+    rng = np.random.default_rng(7)
+    values = rng.normal(size=(11, 2))
+    labels = ["c", "a", "a", "b", "c", "c", "d", "a", "b", "e", "c"]
+    got = M.bootstrap_ci(values, 300, 0.9, np.random.default_rng(3), clusters=labels)
+    keys = sorted(set(labels))
+    draws = np.random.default_rng(3).integers(0, len(keys), size=(300, len(keys)))
+    means = []
+    for row in draws:
+        picked = [values[i] for c in row for i, lab in enumerate(labels) if lab == keys[c]]
+        means.append(np.mean(picked, axis=0))
+    expect = np.quantile(np.array(means), [0.05, 0.95], axis=0).T
+    np.testing.assert_allclose(got, expect, rtol=0, atol=1e-12)
+    # the row order does not matter; singleton clusters are the episode bootstrap
+    perm = rng.permutation(11)
+    shuffled = M.bootstrap_ci(
+        values[perm], 300, 0.9, np.random.default_rng(3), clusters=[labels[i] for i in perm]
+    )
+    np.testing.assert_allclose(shuffled, got, rtol=0, atol=1e-12)
+    single = M.bootstrap_ci(values, 300, 0.9, np.random.default_rng(3), clusters=range(11))
+    plain = M.bootstrap_ci(values, 300, 0.9, np.random.default_rng(3))
+    np.testing.assert_allclose(single, plain, rtol=0, atol=1e-12)
+
+
+def test_path_bootstrap_is_seeded_and_checks_its_inputs():
+    results = [_metrics(str(k), float(k % 5 < 2)) for k in range(30)]
+    paths = {str(k): k // 2 for k in range(30)}
+    s = M.aggregate(results, n_bootstrap=300, seed=1, paths=paths)
+    assert M.aggregate(results, n_bootstrap=300, seed=1, paths=paths).ci == s.ci
+    assert M.aggregate(results, n_bootstrap=300, seed=2, paths=paths).ci != s.ci
+    with pytest.raises(ValueError, match=r"paths: expected the path of every valid episode.*'29'"):
+        M.aggregate(results, paths={k: v for k, v in paths.items() if k != "29"})
+    with pytest.raises(ValueError, match=r"clusters: expected one label per row of values \(3\)"):
+        M.bootstrap_ci(np.zeros(3), clusters=[0, 1])
+    with pytest.raises(ValueError, match="bootstrap_unit"):
+        M.MetricsSummary(0, 0, bootstrap_unit="house")

@@ -3,7 +3,9 @@
 Definitions follow the R2R-CE benchmark (PAPER.md), with success radius ``d_s = 3 m``.
 Each measure is one small function whose docstring gives its formula; `episode_metrics` computes
 all of them for one episode and `aggregate` averages many episodes with 95 % bootstrap
-confidence intervals.
+confidence intervals. The bootstrap resamples episodes, or whole paths when the caller says
+which path each episode follows (the paraphrased instructions of one path share their
+outcome, so the path is the unit of independence).
 
 Positions are world-frame points in metres (z up). Geodesic distance is supplied by the caller
 as a callable ``geodesic(a, b) -> float`` that returns ``inf`` when ``b`` cannot be reached from
@@ -27,7 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +43,9 @@ METRIC_NAMES = ("tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw")
 """Names of the per-episode metrics, in reporting order."""
 
 Geodesic = Callable[[np.ndarray, np.ndarray], float]
+
+BOOTSTRAP_UNITS = ("episode", "path")
+"""What a bootstrap resamples: single episodes, or paths (all episodes of one path together)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -377,12 +382,23 @@ class MetricsSummary:
     excluded: tuple[EpisodeFailure, ...] = ()  # episodes left out of the means
     confidence: float = 0.95  # coverage of the percentile bootstrap intervals
     n_bootstrap: int = 1000  # bootstrap resamples
+    bootstrap_unit: str = "episode"  # what the bootstrap resamples: "episode" or "path"
+    n_paths: int | None = None  # distinct paths among the valid episodes (unit "path")
 
     def __post_init__(self) -> None:
         if self.n_valid + len(self.excluded) != self.n_episodes:
             raise ValueError(
                 f"n_episodes: expected n_valid + len(excluded) = "
                 f"{self.n_valid + len(self.excluded)}, got {self.n_episodes}"
+            )
+        if self.bootstrap_unit not in BOOTSTRAP_UNITS:
+            raise ValueError(
+                f"bootstrap_unit: expected one of {BOOTSTRAP_UNITS}, got {self.bootstrap_unit!r}"
+            )
+        if (self.bootstrap_unit == "path") != (self.n_paths is not None):
+            raise ValueError(
+                f"n_paths: expected a count exactly when bootstrap_unit is 'path', got "
+                f"{self.n_paths!r} with bootstrap_unit {self.bootstrap_unit!r}"
             )
 
     def as_dict(self) -> dict[str, object]:
@@ -394,6 +410,8 @@ class MetricsSummary:
             "ci": {k: [lo, hi] for k, (lo, hi) in self.ci.items()},
             "confidence": self.confidence,
             "n_bootstrap": self.n_bootstrap,
+            "bootstrap_unit": self.bootstrap_unit,
+            "n_paths": self.n_paths,
             "excluded": [{"episode_id": f.episode_id, "reason": f.reason} for f in self.excluded],
         }
 
@@ -403,14 +421,27 @@ def bootstrap_ci(
     n_bootstrap: int = 1000,
     confidence: float = 0.95,
     rng: np.random.Generator | None = None,
+    clusters: Sequence[Hashable] | None = None,
 ) -> np.ndarray:
     """Percentile bootstrap confidence intervals of the mean, column by column.
 
+    Without ``clusters`` every resample draws ``n_episodes`` episodes with replacement. With
+    ``clusters`` (one label per row, e.g. the path an episode follows) every resample draws
+    ``n_clusters`` clusters with replacement and takes the mean over all episodes of the drawn
+    clusters, ``sum_c S_c / sum_c n_c`` (``S_c``: the sum of cluster c's values, ``n_c``: its
+    size): the cluster bootstrap, for episodes that are not independent within a cluster.
+    Clusters are numbered in the sorted order of their labels (order of first appearance if
+    the labels do not sort), so the intervals do not depend on the order of the rows (shards
+    merged in any order give the whole run's intervals). Singleton clusters whose labels sort
+    in row order draw exactly the resamples of the episode bootstrap.
+
     Args:
         values: ``[n_episodes, n_metrics]`` finite values (or ``[n_episodes]``).
-        n_bootstrap: number of resamples (episodes drawn with replacement).
+        n_bootstrap: number of resamples.
         confidence: interval coverage in (0, 1).
         rng: numpy generator (seeded by the caller for reproducibility).
+        clusters: ``[n_episodes]`` hashable labels; rows with equal labels are resampled
+            together. None: every row on its own.
 
     Returns:
         ``[n_metrics, 2]`` (or ``[2]``) lower and upper bounds.
@@ -429,8 +460,27 @@ def bootstrap_ci(
         raise ValueError(f"confidence: expected a value in (0, 1), got {confidence!r}")
     rng = np.random.default_rng(0) if rng is None else rng
     n = v.shape[0]
-    idx = rng.integers(0, n, size=(n_bootstrap, n))
-    means = v[idx].mean(axis=1)  # [n_bootstrap, n_metrics]
+    if clusters is None:
+        idx = rng.integers(0, n, size=(n_bootstrap, n))
+        means = v[idx].mean(axis=1)  # [n_bootstrap, n_metrics]
+    else:
+        labels = list(clusters)
+        if len(labels) != n:
+            raise ValueError(
+                f"clusters: expected one label per row of values ({n}), got {len(labels)}"
+            )
+        try:  # clusters in sorted label order: the draws do not depend on the row order
+            keys = sorted(set(labels))
+        except TypeError:  # labels that do not sort: order of first appearance
+            keys = list(dict.fromkeys(labels))
+        order = {c: k for k, c in enumerate(keys)}  # label -> cluster index
+        member = np.array([order[c] for c in labels], dtype=np.int64)
+        n_clusters = len(order)
+        sums = np.zeros((n_clusters, v.shape[1]), dtype=np.float64)  # [n_clusters, n_metrics]
+        np.add.at(sums, member, v)
+        sizes = np.bincount(member, minlength=n_clusters).astype(np.float64)  # [n_clusters]
+        idx = rng.integers(0, n_clusters, size=(n_bootstrap, n_clusters))
+        means = sums[idx].sum(axis=1) / sizes[idx].sum(axis=1)[:, None]
     alpha = (1.0 - confidence) / 2.0
     bounds = np.quantile(means, [alpha, 1.0 - alpha], axis=0).T  # [n_metrics, 2]
     return bounds[0] if squeeze else bounds
@@ -441,6 +491,7 @@ def aggregate(
     n_bootstrap: int = 1000,
     confidence: float = 0.95,
     seed: int = 0,
+    paths: Mapping[str, Hashable] | None = None,
 ) -> MetricsSummary:
     """Average per-episode metrics, excluding failed / unreachable episodes.
 
@@ -449,6 +500,10 @@ def aggregate(
         n_bootstrap: bootstrap resamples for the confidence intervals.
         confidence: interval coverage (0.95 for 95 % intervals).
         seed: seed of the numpy generator used for resampling.
+        paths: episode_id -> the path it follows (any hashable key, e.g.
+            ``(scene_id, trajectory_id)``), for every valid episode. Given: the bootstrap
+            resamples paths, all episodes of a path together (`bootstrap_ci` with clusters).
+            None: it resamples episodes.
 
     Returns:
         `MetricsSummary` with means and percentile-bootstrap intervals per metric; excluded
@@ -472,6 +527,17 @@ def aggregate(
     for f in excluded:
         logger.warning("episode %s excluded from the means: %s", f.episode_id, f.reason)
     n_total = len(valid) + len(excluded)
+    clusters: list[Hashable] | None = None
+    unit, n_paths = "episode", None
+    if paths is not None:
+        missing = [m.episode_id for m in valid if m.episode_id not in paths]
+        if missing:
+            raise ValueError(
+                f"paths: expected the path of every valid episode, missing {missing[:5]!r}"
+                + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+            )
+        clusters = [paths[m.episode_id] for m in valid]
+        unit, n_paths = "path", len(set(clusters))
     if not valid:
         logger.warning("no valid episode among %d: metrics left empty", n_total)
         return MetricsSummary(
@@ -480,9 +546,12 @@ def aggregate(
             excluded=tuple(excluded),
             confidence=confidence,
             n_bootstrap=n_bootstrap,
+            bootstrap_unit=unit,
+            n_paths=n_paths,
         )
     table = np.array([[getattr(m, k) for k in METRIC_NAMES] for m in valid], dtype=np.float64)
-    bounds = bootstrap_ci(table, n_bootstrap, confidence, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed)
+    bounds = bootstrap_ci(table, n_bootstrap, confidence, rng, clusters)
     means = table.mean(axis=0)
     return MetricsSummary(
         n_episodes=n_total,
@@ -492,4 +561,6 @@ def aggregate(
         excluded=tuple(excluded),
         confidence=confidence,
         n_bootstrap=n_bootstrap,
+        bootstrap_unit=unit,
+        n_paths=n_paths,
     )

@@ -8,10 +8,25 @@ markdown table ``results.md``. An episode that cannot be run (a missing id, a st
 navigable, an unreachable goal, an error inside the episode) is reported as failed and
 excluded; the others go on.
 
+Every interval resamples *paths*, not episodes: the paraphrased instructions of one path
+(episodes sharing ``(scene_id, trajectory_id)``) share their outcome, so the path is the unit
+of independence (``"bootstrap_unit": "path"`` and ``"n_paths"`` in every summary and paired
+difference). Paired differences resample the same paths in both configurations.
+
+Instruction use: ``--instructions swapped`` runs each configuration with every episode given
+another path's instruction from the same house (`vln_policy.episodes.swap`: a donor path
+whose goal lies more than ``--swap-min-goal-distance`` m, straight line, from the episode's
+goal; seeded by ``--swap-seed``); the row is labelled "<configuration> (swapped
+instructions)" and records the episode -> donor mapping. ``--instructions both`` runs each
+configuration both ways. Episodes without a donor are reported as skipped. The report pairs
+every swapped row with the true row of the same configuration (swapped minus true, the same
+episodes and paths).
+
 Configurations can run in separate processes (one per core) and be merged afterwards:
 ``--merge DIR ...`` reads each ``DIR/results.json``, writes one table and adds paired
 differences (the same episodes, resampled together) of every configuration against the
-first one.
+first one with the same instructions, and swapped minus true for every configuration run
+both ways.
 
 Examples::
 
@@ -20,11 +35,14 @@ Examples::
     vln-eval --variants single_view --out outputs/eval_sv &
     vln-eval --variants hnr_lookahead --out outputs/eval_hnr
     vln-eval --merge outputs/eval_sv outputs/eval_hnr --out outputs/eval
+    vln-eval --variants single_view --instructions swapped --out outputs/eval_sv_swapped
+    vln-eval --merge outputs/eval_sv outputs/eval_sv_swapped --out outputs/eval_instructions
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -44,10 +62,31 @@ from vln_policy.cli.common import (
     add_model_arguments,
     load_setup,
 )
+from vln_policy.episodes.r2r import Episode
+from vln_policy.episodes.swap import (
+    DEFAULT_MIN_GOAL_DISTANCE,
+    InstructionSwap,
+    SwapConfig,
+    path_key,
+    swap_instructions,
+    swapped_episode,
+)
 
-__all__ = ["main", "build_parser", "markdown_table"]
+__all__ = [
+    "main",
+    "build_parser",
+    "markdown_table",
+    "paired_differences",
+    "instruction_differences",
+]
 
 logger = logging.getLogger(__name__)
+
+INSTRUCTION_MODES = ("true", "swapped", "both")
+"""``--instructions``: each episode's own instruction, another path's, or both runs."""
+
+SWAP_SUFFIX = " (swapped instructions)"
+"""Appended to the label of a configuration run with swapped instructions."""
 
 LABELS = {
     "single_view": "single-view candidates (no lookahead)",
@@ -64,6 +103,13 @@ class RunSpec:
     variant: str  # candidate representation
     policy: Path | None  # checkpoint (None: default for the variant)
     candidate_only: bool  # no path-branch max
+    instructions: str = "true"  # "true": the episode's own instruction; "swapped": a donor's
+
+    def __post_init__(self) -> None:
+        if self.instructions not in ("true", "swapped"):
+            raise ValueError(
+                f"instructions: expected 'true' or 'swapped', got {self.instructions!r}"
+            )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -98,7 +144,26 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="row label of the (single) configuration, e.g. 'single-view, hard target'",
     )
-    p.add_argument("--n-bootstrap", type=int, default=1000, help="bootstrap resamples")
+    p.add_argument(
+        "--instructions",
+        choices=INSTRUCTION_MODES,
+        default="true",
+        help="'true': each episode's own instruction; 'swapped': another path's instruction "
+        "from the same house (the row label gets '" + SWAP_SUFFIX.strip() + "'); 'both': "
+        "each configuration both ways, with the paired difference",
+    )
+    p.add_argument(
+        "--swap-seed", type=int, default=0, help="seed of the donor choice (swapped instructions)"
+    )
+    p.add_argument(
+        "--swap-min-goal-distance",
+        type=float,
+        default=DEFAULT_MIN_GOAL_DISTANCE,
+        metavar="M",
+        help="a donor path's goal lies more than M metres (straight line, a lower bound of the "
+        "geodesic) from the episode's goal",
+    )
+    p.add_argument("--n-bootstrap", type=int, default=1000, help="bootstrap resamples (of paths)")
     p.add_argument(
         "--merge",
         nargs="+",
@@ -106,7 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="merge the results.json of earlier runs (no episode is run); the first "
-        "configuration is the baseline of the paired differences",
+        "configuration with true (swapped) instructions is the baseline of the paired "
+        "differences of the true (swapped) rows; swapped rows are paired with their true rows",
     )
     add_model_arguments(p)
     p.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
@@ -133,13 +199,52 @@ def _specs(args) -> tuple[list[RunSpec], list[str]]:
     return specs, notes
 
 
+def _instructions(row: dict[str, Any]) -> str:
+    """A row's instruction mode (rows of reports written before swaps: "true")."""
+    return str(row.get("instructions", "true"))
+
+
+def _base_name(row: dict[str, Any]) -> str:
+    """The configuration a row runs, without the swapped-instructions suffix."""
+    name = str(row["name"])
+    return name.removesuffix(SWAP_SUFFIX) if _instructions(row) == "swapped" else name
+
+
+def display_order(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows in report order, except that every swapped-instruction row comes right after the
+    true-instruction row of the same configuration."""
+    out: list[dict[str, Any]] = []
+    placed: set[int] = set()
+    for k, r in enumerate(rows):
+        if k in placed:
+            continue
+        out.append(r)
+        placed.add(k)
+        if _instructions(r) == "true":
+            for j, other in enumerate(rows):
+                if j not in placed and _instructions(other) == "swapped":
+                    if _base_name(other) == r["name"]:
+                        out.append(other)
+                        placed.add(j)
+    return out
+
+
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-    """A markdown table: mean and [95 % CI] per metric, valid / failed counts, s per step."""
-    head = "| configuration | n | failed | TL | NE | OSR | SR | SPL | nDTW | SDTW | s/step |"
-    lines = [head, "|" + "---|" * 11]
-    for r in rows:
+    """A markdown table: mean and [95 % CI] per metric, valid / path / failed counts, s per
+    step; swapped-instruction rows right below their true-instruction rows."""
+    head = (
+        "| configuration | n | paths | failed | TL | NE | OSR | SR | SPL | nDTW | SDTW | s/step |"
+    )
+    lines = [head, "|" + "---|" * 12]
+    for r in display_order(rows):
         s = r["summary"]
-        cells = [r["name"], str(s["n_valid"]), str(len(s["excluded"]))]
+        n_paths = s.get("n_paths")
+        cells = [
+            r["name"],
+            str(s["n_valid"]),
+            "-" if n_paths is None else str(n_paths),
+            str(len(s["excluded"])),
+        ]
         for k in vm.METRIC_NAMES:
             if k not in s["mean"]:
                 cells.append("-")
@@ -155,48 +260,100 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 PAIRED_METRICS = ("sr", "spl", "osr", "ndtw", "ne")
 
 
+def _record_path(record: dict[str, Any]) -> tuple[str, int] | None:
+    """The path ``(scene_id, trajectory_id)`` of a per-episode record, None if not recorded."""
+    if "scene_id" in record and "trajectory_id" in record:
+        return (str(record["scene_id"]), int(record["trajectory_id"]))
+    return None
+
+
+def _paths_of(records: list[dict[str, Any]]) -> dict[str, tuple[str, int]] | None:
+    """episode_id -> path for these records; None when any of them lacks its path (reports
+    written before the path bootstrap, whose episode file is gone): the episode bootstrap."""
+    paths = {}
+    for e in records:
+        key = _record_path(e)
+        if key is None:
+            return None
+        paths[str(e["episode_id"])] = key
+    return paths
+
+
+def _paired(
+    base: dict[str, Any], other: dict[str, Any], n_bootstrap: int, seed: int
+) -> dict[str, Any]:
+    """``other - base`` on the episodes both completed, the same paths resampled in both."""
+    import numpy as np
+
+    base_eps = {e["episode_id"]: e for e in base["episodes"] if "sr" in e}
+    other_eps = {e["episode_id"]: e for e in other["episodes"] if "sr" in e}
+    common = [k for k in base_eps if k in other_eps]
+    paths = _paths_of([base_eps[k] for k in common])
+    entry: dict[str, Any] = {
+        "name": other["name"],
+        "baseline": base["name"],
+        "n": len(common),
+        "bootstrap_unit": "episode" if paths is None else "path",
+        "n_paths": None if paths is None else len(set(paths.values())),
+    }
+    if common:
+        diff = np.array(
+            [[other_eps[k][m] - base_eps[k][m] for m in PAIRED_METRICS] for k in common],
+            np.float64,
+        )
+        clusters = None if paths is None else [paths[k] for k in common]
+        ci = vm.bootstrap_ci(diff, n_bootstrap, 0.95, np.random.default_rng(seed), clusters)
+        entry["mean"] = {m: float(diff[:, i].mean()) for i, m in enumerate(PAIRED_METRICS)}
+        entry["ci"] = {m: [float(ci[i, 0]), float(ci[i, 1])] for i, m in enumerate(PAIRED_METRICS)}
+    return entry
+
+
 def paired_differences(
     rows: list[dict[str, Any]], n_bootstrap: int = 1000, seed: int = 0
 ) -> list[dict[str, Any]]:
-    """Mean difference of every row against ``rows[0]`` on the episodes both completed, with
-    a 95 % paired bootstrap interval (episodes resampled together) per metric."""
-    import numpy as np
-
-    if len(rows) < 2:
-        return []
-    base = {e["episode_id"]: e for e in rows[0]["episodes"] if "sr" in e}
+    """Mean difference of every row against the first row with the same instructions (true
+    or swapped), on the episodes both completed, with a 95 % paired bootstrap interval per
+    metric: the same paths are resampled in both configurations."""
     out = []
-    for r in rows[1:]:
-        other = {e["episode_id"]: e for e in r["episodes"] if "sr" in e}
-        common = [k for k in base if k in other]
-        entry: dict[str, Any] = {"name": r["name"], "baseline": rows[0]["name"], "n": len(common)}
-        if common:
-            diff = np.array(
-                [[other[k][m] - base[k][m] for m in PAIRED_METRICS] for k in common], np.float64
-            )
-            ci = vm.bootstrap_ci(diff, n_bootstrap, 0.95, np.random.default_rng(seed))
-            entry["mean"] = {m: float(diff[:, i].mean()) for i, m in enumerate(PAIRED_METRICS)}
-            entry["ci"] = {
-                m: [float(ci[i, 0]), float(ci[i, 1])] for i, m in enumerate(PAIRED_METRICS)
-            }
-        out.append(entry)
+    for mode in ("true", "swapped"):
+        group = [r for r in rows if _instructions(r) == mode]
+        out.extend(_paired(group[0], r, n_bootstrap, seed) for r in group[1:])  # [] if < 2
     return out
 
 
-def paired_table(diffs: list[dict[str, Any]]) -> str:
-    """Markdown table of `paired_differences` (SR, SPL, OSR, nDTW in points; NE in m)."""
-    if not diffs:
-        return ""
+def instruction_differences(
+    rows: list[dict[str, Any]], n_bootstrap: int = 1000, seed: int = 0
+) -> list[dict[str, Any]]:
+    """Swapped minus true instructions for every configuration run both ways (rows paired by
+    name: "X (swapped instructions)" with "X"; of several rows named "X", the one sharing the
+    most completed episodes, the first on ties), on the episodes both completed, the same
+    paths resampled in both."""
+
+    def completed(row: dict[str, Any]) -> set[str]:
+        return {str(e["episode_id"]) for e in row["episodes"] if "sr" in e}
+
+    out = []
+    for r in rows:
+        if _instructions(r) != "swapped":
+            continue
+        partners = [t for t in rows if _instructions(t) == "true" and t["name"] == _base_name(r)]
+        if partners:
+            done = completed(r)
+            best = max(partners, key=lambda t: len(completed(t) & done))  # first of the ties
+            out.append(_paired(best, r, n_bootstrap, seed))
+    return out
+
+
+def _diff_lines(diffs: list[dict[str, Any]], first: str, names: list[str]) -> list[str]:
     head = (
-        "| configuration - "
-        + diffs[0]["baseline"]
-        + " | n | "
+        f"| {first} | n | paths | "
         + " | ".join("d" + m.upper() if m != "ndtw" else "dnDTW" for m in PAIRED_METRICS)
         + " |"
     )
-    lines = [head, "|" + "---|" * (2 + len(PAIRED_METRICS))]
-    for d in diffs:
-        cells = [d["name"], str(d["n"])]
+    lines = [head, "|" + "---|" * (3 + len(PAIRED_METRICS))]
+    for d, name in zip(diffs, names, strict=True):
+        n_paths = d.get("n_paths")
+        cells = [name, str(d["n"]), "-" if n_paths is None else str(n_paths)]
         for m in PAIRED_METRICS:
             if "mean" not in d:
                 cells.append("-")
@@ -205,10 +362,57 @@ def paired_table(diffs: list[dict[str, Any]]) -> str:
             lo, hi = d["ci"][m]
             cells.append(f"{scale * d['mean'][m]:+.2f} [{scale * lo:+.2f}, {scale * hi:+.2f}]")
         lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def paired_table(diffs: list[dict[str, Any]]) -> str:
+    """Markdown table(s) of `paired_differences` (SR, SPL, OSR, nDTW in points; NE in m),
+    one per baseline."""
+    tables = []
+    for baseline in dict.fromkeys(d["baseline"] for d in diffs):
+        group = [d for d in diffs if d["baseline"] == baseline]
+        lines = _diff_lines(group, f"configuration - {baseline}", [d["name"] for d in group])
+        tables.append("\n".join(lines) + "\n")
+    return "\n".join(tables)
+
+
+def instruction_table(diffs: list[dict[str, Any]]) -> str:
+    """Markdown table of `instruction_differences`: one row per configuration, swapped minus
+    true instructions."""
+    if not diffs:
+        return ""
+    names = [d["baseline"] for d in diffs]
+    lines = _diff_lines(diffs, "configuration: swapped - true instructions", names)
     return "\n".join(lines) + "\n"
 
 
-def _run_spec(spec: RunSpec, args, episodes, gts, worlds, bar) -> dict[str, Any]:
+def _swapped_episodes(
+    episodes: list[Any], swap: InstructionSwap, lookup
+) -> list[Episode | vm.EpisodeFailure]:
+    """The run's episodes with their donors' instructions; those without a donor become
+    failures whose reason says why (reported as skipped)."""
+    out: list[Episode | vm.EpisodeFailure] = []
+    for ep in episodes:
+        if isinstance(ep, vm.EpisodeFailure):
+            out.append(ep)
+        elif ep.episode_id in swap.donors:
+            out.append(swapped_episode(ep, lookup.get(swap.donors[ep.episode_id])))
+        else:
+            reason = swap.skipped.get(ep.episode_id, "no donor instruction")
+            out.append(vm.EpisodeFailure(ep.episode_id, reason))
+    return out
+
+
+def _run_spec(
+    spec: RunSpec,
+    args,
+    episodes,
+    gts,
+    worlds,
+    bar,
+    swap: InstructionSwap | None = None,
+    lookup=None,
+) -> dict[str, Any]:
     from vln_policy.agent import LookaheadAgent
     from vln_policy.env import EnvConfig, VLNEnv
 
@@ -223,10 +427,16 @@ def _run_spec(spec: RunSpec, args, episodes, gts, worlds, bar) -> dict[str, Any]
         spec.candidate_only,
         args.seed,
     )
+    swapped = spec.instructions == "swapped"
+    if swapped:
+        if swap is None or lookup is None:
+            raise ValueError(f"{spec.name}: swapped instructions need the donor mapping")
+        episodes = _swapped_episodes(episodes, swap, lookup)
     agent = LookaheadAgent(setup.models, setup.config)
     env_cfg = EnvConfig(resolution=112)
     results: list[vm.EpisodeMetrics | vm.EpisodeFailure] = []
     per_episode: list[dict[str, Any]] = []
+    paths = {ep.episode_id: path_key(ep) for ep in episodes if isinstance(ep, Episode)}
     decisions, seconds = 0, 0.0
     ready = []
     for ep in episodes:
@@ -265,24 +475,29 @@ def _run_spec(spec: RunSpec, args, episodes, gts, worlds, bar) -> dict[str, Any]
             results.append(r.metrics)
             decisions += len(r.steps)
             seconds += sum(s.seconds for s in r.steps)
-            per_episode.append(
-                {
-                    "episode_id": r.episode_id,
-                    "n_decisions": len(r.steps),
-                    "n_actions": r.n_actions,
-                    **(r.metrics.as_dict() if hasattr(r.metrics, "as_dict") else {}),
-                }
-            )
+            scene_id, trajectory_id = paths[r.episode_id]
+            record = {
+                "episode_id": r.episode_id,
+                "scene_id": scene_id,
+                "trajectory_id": trajectory_id,
+                "n_decisions": len(r.steps),
+                "n_actions": r.n_actions,
+                **(r.metrics.as_dict() if hasattr(r.metrics, "as_dict") else {}),
+            }
+            if swapped:
+                record["instruction_from"] = swap.donors[r.episode_id]
+            per_episode.append(record)
             if bar is not None:
                 bar.update(1)
 
     for s in range(0, len(ready), max(1, args.batch_size)):
         run_batch(ready[s : s + args.batch_size])
-    summary = vm.aggregate(results, n_bootstrap=args.n_bootstrap)
-    return {
+    summary = vm.aggregate(results, n_bootstrap=args.n_bootstrap, paths=paths)
+    row = {
         "name": spec.name,
         "variant": spec.variant,
         "candidate_only": spec.candidate_only,
+        "instructions": spec.instructions,
         "policy": str(setup.policy_path) if setup.policy_path else None,
         "notes": setup.notes,
         "summary": summary.as_dict(),
@@ -290,6 +505,29 @@ def _run_spec(spec: RunSpec, args, episodes, gts, worlds, bar) -> dict[str, Any]
         "n_decisions": decisions,
         "episodes": per_episode,
     }
+    if swapped:
+        ids = [ep.episode_id for ep in episodes]
+        row["instruction_swap"] = swap.restricted(ids).as_dict()
+    return row
+
+
+def _is_skipped(reason: str) -> bool:
+    return reason.startswith("no donor instruction")
+
+
+def _swap_config(args) -> SwapConfig:
+    """`SwapConfig` from the options; errors name the option."""
+    try:
+        return SwapConfig(seed=args.swap_seed, min_goal_distance=args.swap_min_goal_distance)
+    except ValueError as exc:
+        msg = str(exc)
+        for field, option in (
+            ("min_goal_distance", "--swap-min-goal-distance"),
+            ("seed", "--swap-seed"),
+        ):
+            if msg.startswith(field + ":"):
+                msg = option + msg[len(field) :]
+        raise ValueError(msg) from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -298,6 +536,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    if args.n_bootstrap < 1:
+        print(
+            f"vln-eval: error: --n-bootstrap: expected an int >= 1, got {args.n_bootstrap}",
+            file=sys.stderr,
+        )
+        return 2
     if args.merge is not None:
         try:
             return _merge(args)
@@ -319,6 +563,8 @@ def _main(args) -> int:
     import hnr_taichi
     from vln_policy.episodes import read_episodes, read_ground_truth
 
+    modes = ["true", "swapped"] if args.instructions == "both" else [args.instructions]
+    swap_cfg = _swap_config(args) if "swapped" in modes else None  # before any slow work
     hnr_taichi.init()
     t0 = time.perf_counter()
     # lenient: a bad episode (empty or too long instruction, bad pose, ...) is reported as
@@ -344,6 +590,8 @@ def _main(args) -> int:
     if args.shard is not None:
         i, n = _parse_shard(args.shard)
         episodes = episodes[i::n]
+    # donors come from the whole file, so every shard and subset sees the same mapping
+    swap = swap_instructions(eps, swap_cfg) if swap_cfg is not None else None
     gt_path = args.ground_truth
     if gt_path is None and args.episodes == DEFAULT_EPISODES:
         gt_path = DEFAULT_GROUND_TRUTH
@@ -353,6 +601,13 @@ def _main(args) -> int:
         if len(specs) != 1:
             raise ValueError(f"--label: expected one configuration to label, got {len(specs)}")
         specs = [RunSpec(args.label, specs[0].variant, specs[0].policy, specs[0].candidate_only)]
+    specs = [
+        dataclasses.replace(sp, name=sp.name + SWAP_SUFFIX, instructions=m)
+        if m == "swapped"
+        else sp
+        for sp in specs
+        for m in modes
+    ]
     for n in notes:
         print(n)
     worlds: dict[str, Any] = {}
@@ -363,17 +618,21 @@ def _main(args) -> int:
             from tqdm import tqdm
 
             bar = tqdm(total=len(episodes), desc=spec.name[:40], unit="ep")
-        row = _run_spec(spec, args, episodes, gts, worlds, bar)
+        row = _run_spec(spec, args, episodes, gts, worlds, bar, swap, eps)
         if bar is not None:
             bar.close()
         rows.append(row)
         for f in row["summary"]["excluded"]:
-            print(f"[{spec.name}] episode {f['episode_id']} failed: {f['reason']}")
+            what = "skipped" if _is_skipped(f["reason"]) else "failed"
+            print(f"[{spec.name}] episode {f['episode_id']} {what}: {f['reason']}")
     args.out.mkdir(parents=True, exist_ok=True)
     report = {
         "episodes_file": str(args.episodes),
         "n_episodes": len(episodes),
         "n_selected": n_selected,
+        "n_paths": len({path_key(ep) for ep in episodes if isinstance(ep, Episode)}),
+        "bootstrap_unit": "path",
+        "instructions": args.instructions,
         "shard": args.shard,
         "limit": args.limit,
         "max_decisions": args.max_decisions,
@@ -391,25 +650,50 @@ def _write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: i
 
     rows = report["configurations"]
     report["paired_differences"] = paired_differences(rows, n_bootstrap)
+    report["instruction_differences"] = instruction_differences(rows, n_bootstrap)
     atomic_write_json(out / "results.json", report, indent=2)
     table = markdown_table(rows)
     paired = paired_table(report["paired_differences"])
+    instr = instruction_table(report["instruction_differences"])
+    units = {r["summary"].get("bootstrap_unit", "episode") for r in rows}
+    unit = (
+        "paths resampled: the paraphrases of a path together"
+        if units == {"path"}
+        else "resampled by " + " / ".join(sorted(units))
+    )
     md = (
         f"# vln-eval on {source} ({report['n_episodes']} episodes)\n\n"
-        "Means with 95 % bootstrap intervals; OSR, SR, SPL, nDTW, SDTW in %; TL, NE in m; "
-        "failed episodes are excluded from the means.\n\n" + table
+        f"Means with 95 % bootstrap intervals ({unit}); OSR, SR, SPL, nDTW, SDTW in %; TL, NE "
+        "in m; failed and skipped episodes are excluded from the means.\n\n" + table
     )
     if paired:
         md += (
             "\nPaired differences on the episodes both configurations completed (95 % paired "
-            "bootstrap intervals; points, NE in m):\n\n" + paired
+            "bootstrap intervals, the same paths resampled in both; points, NE in m):\n\n" + paired
         )
-    for r in rows:
-        md += f"\n- {r['name']}: " + "; ".join(r["notes"])
+    if instr:
+        md += (
+            "\nInstruction use: swapped minus true instructions, the same configuration on the "
+            "episodes both runs completed (95 % paired path bootstrap; points, NE in m):\n\n"
+            + instr
+        )
+    for r in display_order(rows):
+        notes = list(r["notes"])
+        swap = r.get("instruction_swap")
+        if swap is not None:
+            notes.append(
+                f"instructions of another path of the same house, goal more than "
+                f"{swap['min_goal_distance_m']:g} m away (straight line), swap seed "
+                f"{swap['seed']}; {len(swap['donors'])} episodes swapped, "
+                f"{len(swap['skipped'])} skipped (no donor)"
+            )
+        md += f"\n- {r['name']}: " + "; ".join(notes)
     atomic_write_bytes(out / "results.md", (md + "\n").encode())
     print(table)
     if paired:
         print(paired)
+    if instr:
+        print(instr)
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
 
 
@@ -423,37 +707,76 @@ def _parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def _combine_shards(rows: list[dict[str, Any]], n_bootstrap: int) -> dict[str, Any]:
-    """One configuration's row from the rows of its shards (disjoint episodes)."""
+def _episode_paths(source: object) -> dict[str, tuple[str, int]]:
+    """episode_id -> path from an episode file, for reports whose records lack their path;
+    empty when the file cannot be read."""
+    from vln_policy.episodes import EpisodeFileError, read_episodes
+
+    try:
+        eps = read_episodes(str(source), strict=False)
+    except (EpisodeFileError, OSError, TypeError):
+        return {}
+    return {ep.episode_id: path_key(ep) for ep in eps}
+
+
+def _combine_rows(
+    rows: list[dict[str, Any]], n_bootstrap: int, file_paths: dict[str, tuple[str, int]]
+) -> dict[str, Any]:
+    """One configuration's row from the rows of its shards (disjoint episodes), or one row
+    again, its summary recomputed with the path bootstrap. Records without their path take
+    it from ``file_paths`` (the episode file); if some still lack it, the episode bootstrap."""
     results: list[vm.EpisodeMetrics | vm.EpisodeFailure] = []
     episodes: list[dict[str, Any]] = []
     decisions, seconds = 0, 0.0
+    swaps = [r.get("instruction_swap") for r in rows]
+    if any(sw is not None for sw in swaps):
+        settings = {
+            (sw["seed"], sw["min_goal_distance_m"]) if sw is not None else None for sw in swaps
+        }
+        if len(settings) > 1:
+            raise ValueError(
+                f"--merge: the shards of {rows[0]['name']!r} used different instruction swaps "
+                f"(seed, min goal distance): {sorted(map(str, settings))}"
+            )
     for r in rows:
         for e in r["episodes"]:
             if "sr" in e:
                 results.append(
                     vm.EpisodeMetrics(str(e["episode_id"]), *(e[k] for k in vm.METRIC_NAMES))
                 )
+            if _record_path(e) is None and str(e["episode_id"]) in file_paths:
+                scene_id, trajectory_id = file_paths[str(e["episode_id"])]
+                e = {**e, "scene_id": scene_id, "trajectory_id": trajectory_id}
+            episodes.append(e)
         results.extend(
             vm.EpisodeFailure(str(f["episode_id"]), f["reason"]) for f in r["summary"]["excluded"]
         )
-        episodes.extend(r["episodes"])
         decisions += int(r["n_decisions"])
         seconds += float(r["seconds_per_step"]) * int(r["n_decisions"])
+    paths = _paths_of([e for e in episodes if "sr" in e])
     row = dict(rows[0])
     row.update(
-        summary=vm.aggregate(results, n_bootstrap=n_bootstrap).as_dict(),
+        summary=vm.aggregate(results, n_bootstrap=n_bootstrap, paths=paths).as_dict(),
         seconds_per_step=seconds / max(1, decisions),
         n_decisions=decisions,
         episodes=episodes,
-        n_shards=len(rows),
     )
+    if len(rows) > 1:
+        row["n_shards"] = len(rows)
+    if swaps[0] is not None:
+        donors: dict[str, str] = {}
+        skipped: dict[str, str] = {}
+        for sw in swaps:
+            donors.update(sw["donors"])
+            skipped.update(sw["skipped"])
+        row["instruction_swap"] = {**swaps[0], "donors": donors, "skipped": skipped}
     return row
 
 
 def _merge(args) -> int:
     """``--merge``: one report from several runs' results.json (same episode file); rows of
-    the same configuration from ``--shard`` runs are combined into one."""
+    the same configuration from ``--shard`` runs are combined into one; every summary is
+    recomputed with the path bootstrap."""
     rows: list[dict[str, Any]] = []
     sources, n_eps, notes, seconds = set(), set(), [], 0.0
     for d in args.merge:
@@ -479,21 +802,36 @@ def _merge(args) -> int:
             f"the runs selected different numbers of episodes ({sorted(n_eps)}): each row's n "
             "says how many it ran; paired differences use the episodes both rows ran"
         )
+    source = next(iter(sources))
+    file_paths: dict[str, tuple[str, int]] = {}
+    if any(_record_path(e) is None for r in rows for e in r["episodes"]):
+        file_paths = _episode_paths(source)  # reports written before the path bootstrap
     groups: dict[Any, list[dict[str, Any]]] = {}  # shards of one configuration go together
     for k, r in enumerate(rows):
         key = ("shard", r["name"]) if r.pop("_shard") is not None else ("run", k)
         groups.setdefault(key, []).append(r)
-    rows = [g[0] if len(g) == 1 else _combine_shards(g, args.n_bootstrap) for g in groups.values()]
+    rows = [_combine_rows(g, args.n_bootstrap, file_paths) for g in groups.values()]
+    for r in rows:
+        if r["summary"]["bootstrap_unit"] != "path":
+            notes.append(
+                f"{r['name']}: its episodes' paths are neither in its report nor in {source}: "
+                "its intervals resample episodes, not paths"
+            )
     notes = list(dict.fromkeys(notes))
+    modes = sorted({_instructions(r) for r in rows})
     report = {
-        "episodes_file": next(iter(sources)),
+        "episodes_file": source,
         "n_episodes": max(n_eps),
         "merged_from": [str(d) for d in args.merge],
+        "bootstrap_unit": "path"
+        if all(r["summary"]["bootstrap_unit"] == "path" for r in rows)
+        else "mixed",
+        "instructions": modes[0] if len(modes) == 1 else "both",
         "notes": notes,
         "configurations": rows,
         "seconds": seconds,
     }
-    _write_report(args.out, report, Path(str(report["episodes_file"])).name, args.n_bootstrap)
+    _write_report(args.out, report, Path(str(source)).name, args.n_bootstrap)
     return 0
 
 

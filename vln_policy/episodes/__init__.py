@@ -18,6 +18,13 @@ from vln_policy.episodes.r2r import (
     write_episodes,
     write_ground_truth,
 )
+from vln_policy.episodes.swap import (
+    InstructionSwap,
+    SwapConfig,
+    path_key,
+    swap_instructions,
+    swapped_episode,
+)
 
 __all__ = [
     "ACTIONS",
@@ -29,8 +36,13 @@ __all__ = [
     "Goal",
     "GroundTruth",
     "GroundTruthSet",
+    "InstructionSwap",
+    "SwapConfig",
+    "path_key",
     "read_episodes",
     "read_ground_truth",
+    "swap_instructions",
+    "swapped_episode",
     "write_episodes",
     "write_ground_truth",
 ]
