@@ -509,16 +509,10 @@ def _washing_machine(d: float, w: float, h: float, c: np.ndarray) -> list[Part]:
 
 
 def _tub(d: float, w: float, h: float, c: np.ndarray) -> list[Part]:
+    """Version 1's tub (base and four walls) with a tap at its head end."""
     wall = 0.08
-    light = shade(c, 1.25)
-    return [
-        (_box((d, w, 0.1), (0, 0, 0.05)), c),
-        (_box((wall, w, h), (d / 2 - wall / 2, 0, h / 2)), c),
-        (_box((wall, w, h), (-d / 2 + wall / 2, 0, h / 2)), c),
-        (_box((d, wall, h), (0, w / 2 - wall / 2, h / 2)), light),
-        (_box((d, wall, h), (0, -w / 2 + wall / 2, h / 2)), light),
-        (_cyl(0.02, 0.12, (-d / 2 + wall / 2, w / 2 - 0.25, h - 0.06), sections=8), METAL),
-    ]
+    tap = _cyl(0.02, 0.12, (-d / 2 + wall / 2, w / 2 - 0.25, h - 0.06), sections=8)
+    return [*_parts_v1("tub", d, w, h, c), (tap, METAL)]
 
 
 def _toilet(d: float, w: float, h: float, c: np.ndarray) -> list[Part]:
