@@ -47,11 +47,17 @@ What is stored (``AtlasConfig.stores``) and why; ``n = n_points``, ``H = n_headi
     CLIP embeddings of crops of the grid cells (``crop_embeddings``), pre-training's region
     targets. Each costs a full CLIP forward pass (49 per view), so this multiplies the build
     time by about 25; ask for it when pre-training reads its region targets from the atlas.
+``view_depth`` ``[n, H, resolution, resolution]`` float16 (off by default)
+    the rendered z-depth of every view at full resolution: what the waypoint predictor reads
+    (policy training gets its candidates, and ground-truth lookahead its lookahead nodes, from
+    the same predictor as evaluation). float16 keeps it to ``2 r^2`` bytes a view (4 mm at
+    10 m, far below the predictor's 0.25 m distance bins).
 
 Features (``embedding``, ``grid``, ``rgbd_rgb``, ``regions``) are stored as ``dtype`` (float16
-by default), depths as float32 (they place points: float16 would move a point at 10 m by up to
-4 mm), RGB as uint8. Every house is built with one torch thread, one raycasting thread and
-CLIP batches of 48 views, so an entry's bytes do not depend on how many workers built it.
+by default), the depths that place points as float32 (float16 would move a point at 10 m by up
+to 4 mm), ``view_depth`` as float16, RGB as uint8. Every house is built with one torch thread,
+one raycasting thread and CLIP batches of 48 views, so an entry's bytes do not depend on how
+many workers built it.
 
 Views are rendered at ``resolution`` (224 px, the CLIP input); policy training that renders at
 another resolution (``PolicyTrainConfig.resolution`` is 112) and resizes for CLIP gets slightly
@@ -133,7 +139,7 @@ logger = logging.getLogger(__name__)
 ATLAS_FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 #: What an entry can store (see the module docstring).
-STORES = ("embedding", "grid", "depth", "rgb_points", "rgbd", "regions")
+STORES = ("embedding", "grid", "depth", "rgb_points", "rgbd", "regions", "view_depth")
 _DEFAULT_STORES = ("embedding", "grid", "depth", "rgb_points", "rgbd")
 #: The arrays of each store.
 _STORE_ARRAYS = {
@@ -143,6 +149,7 @@ _STORE_ARRAYS = {
     "rgb_points": ("rgb_points", "rgb_points_depth"),
     "rgbd": ("rgbd_rgb", "rgbd_depth"),
     "regions": ("regions",),
+    "view_depth": ("view_depth",),
 }
 _DTYPES = ("float16", "float32")
 _ON_STALE = ("rebuild", "refuse")
@@ -627,6 +634,8 @@ class AtlasViews(NamedTuple):
         rgbd_rgb: ``[n_views, r, r, 3]`` float32 area-averaged RGB in [0, 1].
         rgbd_depth: ``[n_views, r, r]`` float32 median depth.
         regions: ``[n_views, gh * gw, D]`` float32 crop embeddings of the grid cells.
+        view_depth: ``[n_views, resolution, resolution]`` float32 the rendered z-depth (the
+            waypoint predictor's input).
     """
 
     directions: torch.Tensor
@@ -639,6 +648,7 @@ class AtlasViews(NamedTuple):
     rgbd_rgb: torch.Tensor | None
     rgbd_depth: torch.Tensor | None
     regions: torch.Tensor | None
+    view_depth: torch.Tensor | None = None
 
 
 def _wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -716,6 +726,39 @@ class HouseAtlas:
         entry = Path(out_dir) / house.key
         manifest = _check_entry(entry, expected, verify=verify)
         return cls(entry, manifest, world)
+
+    @classmethod
+    def open_recorded(
+        cls,
+        out_dir: str | os.PathLike,
+        house: AtlasHouse | str | os.PathLike,
+        clip: str,
+        *,
+        clip_seed: int = 0,
+        world: Any | None = None,
+        clip_info: dict[str, Any] | None = None,
+        verify: bool = True,
+    ) -> HouseAtlas:
+        """Open the entry of ``house`` with the settings its manifest records (a reader that
+        does not choose the lattice, e.g. policy training), checked against ``clip`` and the
+        house as :meth:`open` checks them.
+
+        Raises:
+            AtlasEntryError: missing, corrupted or stale entry, or settings this version of
+                the atlas cannot read.
+        """
+        house = _as_house(house)
+        entry = Path(out_dir) / house.key
+        recorded = (_read_manifest(entry).get("provenance") or {}).get("settings") or {}
+        names = {f.name for f in dataclasses.fields(AtlasConfig)} - {"clip", "clip_seed"}
+        kw = {k: (tuple(v) if k == "stores" else v) for k, v in recorded.items() if k in names}
+        try:
+            cfg = AtlasConfig(clip=clip, clip_seed=clip_seed, **kw)
+        except (TypeError, ValueError) as exc:
+            raise AtlasEntryError(
+                "stale", entry, f"atlas entry {str(entry)!r} records unreadable settings: {exc}"
+            ) from None
+        return cls.open(out_dir, house, cfg, world=world, clip=clip_info, verify=verify)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -851,6 +894,7 @@ class HouseAtlas:
                     "rgbd_rgb",
                     "rgbd_depth",
                     "regions",
+                    "view_depth",
                 )
             ),
         )
@@ -1071,6 +1115,8 @@ def _encode_views(
         view_index = torch.arange(len(rgb)).repeat_interleave(n_cells)
         crops = encoder.crop_embeddings(rgb, boxes, view_index)
         out["regions"] = crops.reshape(len(rgb), n_cells, -1).cpu().numpy()
+    if "view_depth" in stores:
+        out["view_depth"] = r.depth.astype(np.float16)
     return {k: v.reshape(c, n_dir, *v.shape[1:]) for k, v in out.items()}
 
 
@@ -1090,6 +1136,7 @@ def _array_specs(cfg: AtlasConfig, n: int, encoder: Any) -> dict[str, tuple[tupl
         "rgbd_rgb": ((n, h, q, q, 3), f),
         "rgbd_depth": ((n, h, q, q), np.float32),
         "regions": ((n, h, gh * gw, d), f),
+        "view_depth": ((n, h, cfg.resolution, cfg.resolution), np.float16),
     }
     names = [a for s in cfg.stores for a in _STORE_ARRAYS[s]]
     return {a: specs[a] for a in names}

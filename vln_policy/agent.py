@@ -60,6 +60,7 @@ from vln_policy.model import (
     nearest_candidate_target,
     nearest_unvisited_target,
     soft_target_loss,
+    stop_then_branch_log_probs,
 )
 from vln_policy.representations import (
     CandidateNodes,
@@ -84,8 +85,10 @@ __all__ = [
     "NavigationModels",
     "StepRecord",
     "EpisodeResult",
+    "DecisionTrace",
     "LookaheadAgent",
     "free_distances",
+    "lift_atlas_views",
     "lift_observation",
     "occupancy_waypoints",
     "teacher_targets",
@@ -96,6 +99,7 @@ logger = logging.getLogger(__name__)
 VARIANTS = ("single_view", "hnr_lookahead", "gt_lookahead")
 TARGETS = ("soft", "hard")
 WAYPOINT_SOURCES = ("predictor", "occupancy")
+STOP_AGAINST = ("candidates", "branch")
 N_VIEWS = 12
 VIEW_STEP = 2.0 * math.pi / N_VIEWS
 
@@ -120,6 +124,12 @@ class AgentConfig:
     gt_resolution: int = 112  # side of the real views rendered at candidates (gt_lookahead)
     hnr_samples: int | None = None  # override HNR's samples per ray at inference (None: keep)
     no_stop_decisions: int = 1  # STOP is masked for this many first decisions (start != goal)
+    stop_against: str = "candidates"  # STOP vs "candidates" (own scores) or "branch" (paper)
+    lookahead_max_turn_deg: float = 90.0  # lookahead nodes within this of the travel direction
+    lookahead_beyond_candidate: bool = True  # ... and farther from the agent than the candidate
+    teacher_stop_when_no_closer: bool = True  # teacher stops inside success_distance if no
+    # candidate is nearer the goal than the agent (False: only within stop_distance)
+    success_distance: float = 3.0  # the episode's success radius (m), for the teacher
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -160,8 +170,19 @@ class AgentConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
-        if not isinstance(self.branch_max, bool):
-            raise TypeError(f"branch_max: expected a bool, got {self.branch_max!r}")
+        for name in ("branch_max", "lookahead_beyond_candidate", "teacher_stop_when_no_closer"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
+        if self.stop_against not in STOP_AGAINST:
+            raise ValueError(
+                f"stop_against: expected one of {STOP_AGAINST}, got {self.stop_against!r}"
+            )
+        t = self.lookahead_max_turn_deg
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= 180:
+            raise ValueError(f"lookahead_max_turn_deg: expected degrees in (0, 180], got {t!r}")
+        d = self.success_distance
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d < math.inf:
+            raise ValueError(f"success_distance: expected a finite number > 0, got {d!r}")
         if self.hnr_samples is not None and (
             isinstance(self.hnr_samples, bool) or not isinstance(self.hnr_samples, int)
         ):
@@ -213,6 +234,43 @@ class EpisodeResult:
     def seconds_per_step(self) -> float:
         """Mean wall time per navigation decision."""
         return self.seconds / max(1, len(self.steps))
+
+
+@dataclass
+class DecisionTrace:
+    """One decision of one episode as `LookaheadAgent.run`'s ``on_decision`` callback sees it:
+    what the agent observed, its candidates, its map and the policy's scores, before it moves.
+    Built only when a callback is given (diagnostic pictures); the clouds are the live ones,
+    valid during the call.
+    """
+
+    episode_index: int  # index of the episode's env in run()'s envs
+    decision: int  # 0-based decision number
+    max_decisions: int  # the episode's decision budget
+    env: VLNEnv  # world, episode and the trajectory so far
+    observation: Any  # the env's Observation at the decision (rgb [12, H, W, 3], depth, pose)
+    heading: float  # heading the candidate angles are relative to (radians)
+    candidates: CandidateNodes  # this decision's candidate and lookahead nodes
+    candidate_nodes: list[int]  # map node of each candidate (row of candidates.positions)
+    node_positions: np.ndarray  # [n_nodes, 3] the topological map's nodes
+    node_kinds: np.ndarray  # [n_nodes] NodeKind values
+    current_node: int  # the agent's map node
+    scores: np.ndarray  # [1 + n_nodes] action scores: column 0 STOP, node n at n + 1; -inf masked
+    action: int = -1  # the chosen column (0 STOP, else node + 1)
+    steps: list[StepRecord] = field(default_factory=list)  # the earlier decisions
+    cloud: FeatureCloud | None = None  # the feature cloud, this decision's panorama lifted
+    rgb_cloud: RGBPointCloud | None = None  # the observed RGB points (HNR variant)
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        """``[1 + n_nodes]`` softmax of the finite scores (0 where masked)."""
+        s = np.asarray(self.scores, np.float64)
+        ok = np.isfinite(s)
+        p = np.zeros_like(s)
+        if ok.any():
+            e = np.exp(s[ok] - s[ok].max())
+            p[ok] = e / e.sum()
+        return p
 
 
 # ----------------------------------------------------------------------------- waypoints
@@ -270,6 +328,25 @@ def occupancy_waypoints(
     return nms_waypoints(heat, max_candidates=max_candidates, threshold=threshold)
 
 
+def lift_atlas_views(
+    cloud: FeatureCloud, rgb_cloud: RGBPointCloud | None, views: Any, step: int
+) -> None:
+    """`lift_observation` for a panorama read from a feature atlas (`AtlasViews`): its grid
+    features lifted with the stored region depth, its stored RGB points (the same cloud as a
+    live render-and-encode at the snapped pose)."""
+    if views.grid is None or views.depth is None:
+        raise ValueError("atlas: the HNR variant needs the stores 'grid' and 'depth'")
+    cloud.add_views(views.grid, views.depth, views.poses, step=step)
+    if rgb_cloud is not None:
+        if views.rgb_points is None:
+            raise ValueError("atlas: the HNR variant needs the store 'rgb_points'")
+        rgb_cloud.append(
+            RGBPointCloud.from_views(
+                views.rgb_points.numpy(), views.rgb_points_depth.numpy(), views.poses, stride=1
+            )
+        )
+
+
 def lift_observation(
     cloud: FeatureCloud,
     rgb_cloud: RGBPointCloud | None,
@@ -304,6 +381,7 @@ def teacher_targets(
     mask: torch.Tensor,
     agent_goal_distance: torch.Tensor,
     stop_distance: float = 1.5,
+    success_distance: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The teacher's action and stop flag for a batch of maps.
 
@@ -313,12 +391,20 @@ def teacher_targets(
         mask: ``[batch, n_nodes]`` real nodes.
         agent_goal_distance: ``[batch]`` the agent's own geodesic distance to the goal.
         stop_distance: STOP when the agent is within this distance (m).
+        success_distance: when given, also STOP within this distance (m) when no candidate is
+            nearer the goal than the agent (moving could only leave the success radius).
 
     Returns:
         ``(action [batch] int64, stop [batch] bool)``: the score column of the candidate
         nearest the goal (``node + 1``), 0 = STOP (within ``stop_distance``, or no candidate).
     """
     stop = agent_goal_distance <= stop_distance
+    if success_distance is not None:
+        is_cand = (kinds.long() == int(NodeKind.CANDIDATE)) & mask.bool()
+        nearest = torch.where(is_cand, goal_distances, torch.full_like(goal_distances, math.inf))
+        nearest = nearest.min(dim=1).values if nearest.shape[1] else agent_goal_distance + 1
+        no_closer = ~(nearest < agent_goal_distance)
+        stop = stop | ((agent_goal_distance <= success_distance) & no_closer)
     target = nearest_candidate_target(goal_distances, kinds, mask, stop=stop)
     return target.argmax(dim=1), stop
 
@@ -388,13 +474,22 @@ class LookaheadAgent:
         world = ep.env.world
         last: dict[str, Any] = {}
 
+        forward_only = cfg.lookahead_max_turn_deg < 180 or cfg.lookahead_beyond_candidate
+        n_considered = max(cfg.max_lookahead, cfg.max_candidates) if forward_only else None
+        look_kw = {
+            "threshold": cfg.lookahead_threshold,
+            "max_lookahead": cfg.max_lookahead,
+            "max_turn": math.radians(cfg.lookahead_max_turn_deg),
+            "beyond_candidate": cfg.lookahead_beyond_candidate,
+        }
+
         def lookahead_waypoints(depth: torch.Tensor) -> WaypointCandidates:
             return self._waypoints(
                 world,
                 depth,
                 last["positions"],
                 last["headings"],
-                cfg.max_lookahead,
+                cfg.max_lookahead if n_considered is None else n_considered,
                 cfg.lookahead_threshold,
             )
 
@@ -419,19 +514,29 @@ class LookaheadAgent:
                 )
                 return RenderedPanoramas(out.views.float(), depth)
 
-            return HNRLookaheadRepresentation(
-                render,
-                lookahead_waypoints,
-                threshold=cfg.lookahead_threshold,
-                max_lookahead=cfg.max_lookahead,
-            )
+            return HNRLookaheadRepresentation(render, lookahead_waypoints, **look_kw)
 
         clip = self.models.clip
+
+        atlas = ep.env.atlas
 
         def render_gt(positions: torch.Tensor, headings: torch.Tensor) -> RenderedPanoramas:
             pos = positions.detach().cpu().numpy().astype(np.float64)
             hd = headings.detach().cpu().numpy().astype(np.float64)
             last["positions"], last["headings"] = pos, hd
+            if atlas is not None:  # training on the atlas: the snapped panoramas
+                snap = atlas.snap(pos.reshape(-1, 3), hd.reshape(-1))
+                panos = [
+                    atlas.panorama(int(i), int(h))
+                    for i, h in zip(snap.index, snap.heading_index, strict=True)
+                ]
+                if panos[0].view_depth is None or panos[0].embedding is None:
+                    raise ValueError(
+                        "atlas: ground-truth lookahead needs the stores 'embedding' and "
+                        "'view_depth'"
+                    )
+                views = torch.stack([v.embedding for v in panos]).float()
+                return RenderedPanoramas(views, torch.stack([v.view_depth for v in panos]))
             rgb, depth = [], []
             for p, h in zip(pos, hd, strict=True):
                 r = world.render_panorama(p, float(h), resolution=cfg.gt_resolution, ids=False)
@@ -441,12 +546,7 @@ class LookaheadAgent:
             views = emb.reshape(len(pos), N_VIEWS, -1).float()
             return RenderedPanoramas(views, torch.from_numpy(np.stack(depth)).float())
 
-        return GroundTruthLookaheadRepresentation(
-            render_gt,
-            lookahead_waypoints,
-            threshold=cfg.lookahead_threshold,
-            max_lookahead=cfg.max_lookahead,
-        )
+        return GroundTruthLookaheadRepresentation(render_gt, lookahead_waypoints, **look_kw)
 
     def _goal_distance(self, ep: _Episode, points: np.ndarray) -> np.ndarray:
         grid = ep.env.world.occupancy
@@ -457,6 +557,38 @@ class LookaheadAgent:
         d = ep.goal_field[ijc[:, 0], ijc[:, 1]].astype(np.float64)
         return np.where(inside, d, np.inf)
 
+    def _perceive(
+        self, obs: list[Any], device: Any
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """View embeddings ``[n, 12, D]``, grid features ``[n, 12, gh, gw, D]`` (None when an
+        atlas does not store them) and depth ``[n, 12, H, W]`` (None when an atlas does not
+        store it) of the observations: CLIP on the rendered views, or the atlas's views."""
+        n = len(obs)
+        from_atlas = [o.views is not None for o in obs]
+        if any(from_atlas) and not all(from_atlas):
+            raise ValueError("envs: expected all environments with an atlas or none, got a mix")
+        if not from_atlas[0]:
+            rgb = torch.from_numpy(np.concatenate([o.rgb for o in obs]))
+            depth = torch.from_numpy(np.stack([o.depth for o in obs])).float()
+            vf = self.models.clip.encode_views(rgb)
+            emb = vf.embedding.reshape(n, N_VIEWS, -1).to(device)
+            grid = vf.grid.reshape(n, N_VIEWS, *vf.grid.shape[1:])
+            return emb, grid, depth
+        views = [o.views for o in obs]
+        if views[0].embedding is None:
+            raise ValueError("atlas: expected the store 'embedding' (view features), it has none")
+        emb = torch.stack([v.embedding for v in views]).to(device)
+        grid = None if views[0].grid is None else torch.stack([v.grid for v in views])
+        depth = None
+        if obs[0].depth is not None:
+            depth = torch.from_numpy(np.stack([o.depth for o in obs])).float()
+        if depth is None and self.config.waypoint_source == "predictor":
+            raise ValueError(
+                "atlas: waypoint_source='predictor' needs the store 'view_depth' (the "
+                "predictor's input), the atlas has none"
+            )
+        return emb, grid, depth
+
     # ------------------------------------------------------------------ the loop
     def run(
         self,
@@ -466,6 +598,7 @@ class LookaheadAgent:
         teacher_probability: float = 1.0,
         generator: torch.Generator | None = None,
         progress: Callable[[int, int], None] | None = None,
+        on_decision: Callable[[DecisionTrace], None] | None = None,
     ) -> list[EpisodeResult] | tuple[list[EpisodeResult], torch.Tensor, int]:
         """Run one episode per environment, in lock-step.
 
@@ -477,6 +610,9 @@ class LookaheadAgent:
             teacher_probability: see ``train``.
             generator: torch generator for the sampling (seeded by the caller).
             progress: ``progress(decision, n_active)`` called after every decision.
+            on_decision: ``on_decision(trace)`` called for every episode at every decision,
+                with its `DecisionTrace`, after the policy chose and before the agent moves
+                (None: no trace is built). Its time is not counted in the episode's seconds.
 
         Returns:
             Eval: one `EpisodeResult` per env. Train: ``(results, loss_sum, n_terms)`` with
@@ -531,7 +667,9 @@ class LookaheadAgent:
                 if not active:
                     break
                 t0 = time.perf_counter()
-                out = self._decide(active, words_all, tmask, train, decision)
+                out = self._decide(
+                    active, words_all, tmask, train, decision, trace=on_decision is not None
+                )
                 if train:
                     loss_sum = loss_sum + out["loss"]
                     n_terms += len(active)
@@ -542,6 +680,13 @@ class LookaheadAgent:
                     sampled = torch.multinomial(probs, 1, generator=generator).squeeze(1)
                     actions = torch.where(use_teacher, out["teacher"], sampled.to(actions.device))
                 seconds = (time.perf_counter() - t0) / len(active)
+                if on_decision is not None:
+                    t_cb = time.perf_counter()
+                    for j, tr in enumerate(out["traces"]):
+                        tr.action = int(actions[j])
+                        on_decision(tr)
+                    for ep in active:  # the callback's time is not the episode's
+                        ep.start_time += time.perf_counter() - t_cb
                 for j, ep in enumerate(active):
                     self._act(ep, int(actions[j]), out["node_ids"][j], out["records"][j], seconds)
                     if ep.done:
@@ -566,19 +711,18 @@ class LookaheadAgent:
         tmask: torch.Tensor,
         train: bool,
         decision: int,
+        trace: bool = False,
     ) -> dict[str, Any]:
         cfg = self.config
         models = self.models
         policy = models.policy
         device = next(policy.parameters()).device
         obs = [e.env.observe() for e in active]
-        rgb = torch.from_numpy(np.concatenate([o.rgb for o in obs]))
-        depth = torch.from_numpy(np.stack([o.depth for o in obs])).float()
-        vf = models.clip.encode_views(rgb)
-        emb = vf.embedding.reshape(len(active), N_VIEWS, -1).to(device)
-        grid = vf.grid.reshape(len(active), N_VIEWS, *vf.grid.shape[1:])
+        emb, grid, depth = self._perceive(obs, device)
         positions = np.stack([o.position for o in obs])
-        headings = np.array([o.heading for o in obs])
+        # on an atlas the views look from the snapped heading: candidate angles are relative
+        # to it (the position error, about 0.2 m, is left: nodes stay where the agent is)
+        headings = np.array([o.heading if o.snap is None else float(o.snap.heading) for o in obs])
         # waypoints, batched over episodes (the occupancy oracle runs per world)
         if cfg.waypoint_source == "predictor":
             wp = models.waypoints.predict(
@@ -603,8 +747,11 @@ class LookaheadAgent:
         vmask = torch.ones(len(active), N_VIEWS, dtype=torch.bool, device=device)
         visited_feat = policy.encode_views(emb, vmask, angles)
         samples, node_ids, records, goal_d, kinds_l, agent_d = [], [], [], [], [], []
+        pending: list[tuple[Any, ...]] = []  # what the decision traces need (trace=True)
         for j, ep in enumerate(active):
-            if ep.cloud is not None:
+            if ep.cloud is not None and obs[j].views is not None:
+                lift_atlas_views(ep.cloud, ep.rgb_cloud, obs[j].views, decision)
+            elif ep.cloud is not None:
                 lift_observation(
                     ep.cloud,
                     ep.rgb_cloud,
@@ -662,6 +809,8 @@ class LookaheadAgent:
             )
             samples.append(graph_sample_from_map(tmap, positions[j], float(headings[j])))
             node_ids.append(tmap)
+            if trace:
+                pending.append((obs[j], float(headings[j]), nodes, list(cand_ids)))
             if train:
                 goal_d.append(torch.as_tensor(self._goal_distance(ep, tmap.positions)))
                 agent_d.append(float(self._goal_distance(ep, positions[j][None])[0]))
@@ -669,7 +818,11 @@ class LookaheadAgent:
         batch = collate_graphs([s._replace(features=s.features.to(device)) for s in samples])
         idx = torch.tensor([e.index for e in active], device=device)
         out = policy(words_all[idx], tmask[idx], batch)
-        if cfg.branch_max:
+        if cfg.branch_max and cfg.stop_against == "candidates":
+            scores = stop_then_branch_log_probs(
+                out.logits, out.branch_logits, batch.kinds, batch.mask
+            )
+        elif cfg.branch_max:
             scores = out.branch_logits
         else:
             is_cand = (batch.kinds == int(NodeKind.CANDIDATE)) & batch.mask
@@ -688,6 +841,10 @@ class LookaheadAgent:
             "node_ids": node_ids,
             "records": records,
         }
+        if trace:
+            result["traces"] = [
+                self._trace(ep, decision, *pending[j], act_scores[j]) for j, ep in enumerate(active)
+            ]
         if train:
             n = batch.mask.shape[1]
             gd = torch.stack(
@@ -695,7 +852,14 @@ class LookaheadAgent:
             ).to(device)
             gd = torch.nan_to_num(gd, nan=math.inf)
             ad = torch.tensor(agent_d, device=device)
-            teacher, stop = teacher_targets(gd, batch.kinds, batch.mask, ad, cfg.stop_distance)
+            teacher, stop = teacher_targets(
+                gd,
+                batch.kinds,
+                batch.mask,
+                ad,
+                cfg.stop_distance,
+                cfg.success_distance if cfg.teacher_stop_when_no_closer else None,
+            )
             if cfg.target == "soft":
                 target = nearest_candidate_target(gd, batch.kinds, batch.mask, stop=stop)
                 loss = soft_target_loss(scores, target) * len(active)
@@ -705,6 +869,36 @@ class LookaheadAgent:
             result["loss"] = loss
             result["teacher"] = teacher
         return result
+
+    def _trace(
+        self,
+        ep: _Episode,
+        decision: int,
+        observation: Any,
+        heading: float,
+        nodes: CandidateNodes,
+        cand_ids: list[int],
+        scores: torch.Tensor,
+    ) -> DecisionTrace:
+        tmap = ep.tmap
+        n = tmap.n_nodes
+        return DecisionTrace(
+            episode_index=ep.index,
+            decision=decision,
+            max_decisions=self.config.max_decisions,
+            env=ep.env,
+            observation=observation,
+            heading=heading,
+            candidates=nodes,
+            candidate_nodes=cand_ids,
+            node_positions=np.asarray(tmap.positions, np.float64).copy(),
+            node_kinds=np.asarray(tmap.kinds).copy(),
+            current_node=int(tmap.current),
+            scores=scores[: n + 1].detach().float().cpu().numpy(),
+            steps=list(ep.steps),
+            cloud=ep.cloud,
+            rgb_cloud=ep.rgb_cloud,
+        )
 
     def _act(
         self, ep: _Episode, action: int, tmap: TopologicalMap, record: StepRecord, seconds: float

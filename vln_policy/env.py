@@ -10,6 +10,17 @@ and steps with low-level actions toward a target point along the world's shortes
 returns the actions it took; :func:`actions_to_target` is the same controller on a bare agent
 (the episode generator uses it for dense ground truth).
 
+Graph-level moves (``EnvConfig(controller="graph")``, policy training): ``move_to`` puts the
+agent at the target along the world's shortest path in one go (the trajectory gets the path's
+vertices, the heading is the direction of the path's last segment) and charges
+``ceil(length / forward_step)`` FORWARD actions to the step limit; no collision can happen.
+Evaluation always runs the low-level controller.
+
+Observations from a feature atlas (``VLNEnv(..., atlas=HouseAtlas)``, policy training only):
+the pose is snapped to the atlas lattice and ``Observation.views`` holds the stored views of
+the snapped panorama (CLIP embeddings, grid features, depth); ``rgb`` is None and ``depth`` is
+the stored full-resolution depth when the atlas has it. Nothing is rendered.
+
 Example::
 
     world = World.from_seed(0, n_rooms=4)
@@ -45,6 +56,8 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+CONTROLLERS = ("actions", "graph")
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -58,6 +71,7 @@ class EnvConfig:
     success_distance: float = vm.SUCCESS_DISTANCE  # success radius d_s in metres
     controller_tolerance: float = 0.2  # move_to stops within this distance of the target (m)
     controller_max_actions: int = 400  # move_to gives up after this many actions
+    controller: str = "actions"  # move_to: "actions" (low-level controller) or "graph" (placed)
 
     def __post_init__(self) -> None:
         for name in ("max_steps", "resolution", "controller_max_actions"):
@@ -70,6 +84,8 @@ class EnvConfig:
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
         if not isinstance(self.render, bool):
             raise TypeError(f"render: expected a bool, got {self.render!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller: expected one of {CONTROLLERS}, got {self.controller!r}")
         tol = self.controller_tolerance
         if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
             raise ValueError(f"controller_tolerance: expected a finite number > 0, got {tol!r}")
@@ -86,6 +102,9 @@ class Observation:
         heading: agent heading in radians, counter-clockwise from +x, in [-pi, pi).
         instruction: the episode's instruction text.
         step: actions taken so far.
+        views: the atlas views of the snapped panorama (`hnr_taichi.atlas.AtlasViews`; None
+            without an atlas).
+        snap: where the pose was snapped (`hnr_taichi.atlas.Snap`; None without an atlas).
     """
 
     rgb: np.ndarray | None
@@ -94,6 +113,8 @@ class Observation:
     heading: float
     instruction: str
     step: int
+    views: Any = None
+    snap: Any = None
 
 
 def _wrap(a: float) -> float:
@@ -240,6 +261,8 @@ class VLNEnv:
         config: environment settings.
         ground_truth: optional dense ground truth; its locations are the nDTW reference
             (otherwise the episode's reference path, or start and goal).
+        atlas: a `hnr_taichi.atlas.HouseAtlas` of the world: observations are read from it
+            (snapped to its lattice) instead of rendered (training only).
 
     Raises:
         ValueError: naming the episode, when its start is not navigable or its goal cannot be
@@ -252,6 +275,7 @@ class VLNEnv:
         episode: Episode,
         config: EnvConfig | None = None,
         ground_truth: GroundTruth | None = None,
+        atlas: Any = None,
     ):
         if not isinstance(world, World):
             raise TypeError(f"world: expected a World, got {type(world).__name__}")
@@ -265,10 +289,13 @@ class VLNEnv:
                 f"ground_truth: expected the record of episode {episode.episode_id!r}, "
                 f"got {ground_truth.episode_id!r}"
             )
+        if atlas is not None and not callable(getattr(atlas, "snap", None)):
+            raise TypeError(f"atlas: expected a HouseAtlas, got {type(atlas).__name__}")
         self.world = world
         self.episode = episode
         self.config = config
         self.ground_truth = ground_truth
+        self.atlas = atlas
         eid = episode.episode_id
         start = episode.start_position_array
         if not bool(world.is_navigable(start[None])[0]):
@@ -372,6 +399,8 @@ class VLNEnv:
             raise ValueError(f"target: expected a finite point [3], got {t.tolist()}")
         tol = self.config.controller_tolerance if tolerance is None else float(tolerance)
         limit = self.config.controller_max_actions if max_actions is None else int(max_actions)
+        if self.config.controller == "graph":
+            return self._place(agent, t, tol)
         return _drive(
             self.world,
             lambda: (agent.position, agent.heading),
@@ -385,6 +414,34 @@ class VLNEnv:
 
     teleport = move_to  # ETPNav's "teleport" to a graph node, executed with low-level actions
 
+    def _place(self, agent: Agent, target: np.ndarray, tolerance: float) -> list[Action]:
+        """The graph-level move (see the module docstring)."""
+        p = agent.position
+        if float(np.linalg.norm(target[:2] - p[:2])) <= tolerance:
+            return []
+        path = np.asarray(self.world.shortest_path(p, target), float).reshape(-1, 3)
+        pts = np.concatenate([p[None], path[1:], target[None]])
+        seg = np.diff(pts[:, :2], axis=0)
+        length = np.linalg.norm(seg, axis=1)
+        moving = np.nonzero(length > 1e-6)[0]
+        if len(moving) == 0:
+            return []
+        last = seg[moving[-1]]
+        heading = math.atan2(float(last[1]), float(last[0]))
+        agent.place(target, heading)
+        n_forward = max(1, math.ceil(float(length.sum()) / self.config.forward_step - 1e-9))
+        n_forward = min(n_forward, self.config.max_steps - len(self.actions))
+        self.trajectory.extend(q.copy() for q in pts[1:][length > 1e-6])
+        self.trajectory[-1] = agent.position
+        taken = [Action.FORWARD] * n_forward
+        self.actions.extend(taken)
+        if len(self.actions) >= self.config.max_steps:
+            self.done = True
+            logger.info(
+                "episode %s: step limit %d reached", self.episode.episode_id, len(self.actions)
+            )
+        return taken
+
     # ------------------------------------------------------------------ observation / metrics
     def observe(self) -> Observation:
         """The observation at the agent's current pose (renders when the config says so)."""
@@ -392,6 +449,21 @@ class VLNEnv:
             raise RuntimeError(f"episode {self.episode.episode_id}: call reset() first")
         pos = self.agent.position
         rgb = depth = None
+        if self.atlas is not None:
+            snap = self.atlas.snap(pos, self.agent.heading)
+            views = self.atlas.panorama(snap.index, snap.heading_index)
+            if views.view_depth is not None:
+                depth = views.view_depth.numpy()
+            return Observation(
+                None,
+                depth,
+                pos,
+                self.agent.heading,
+                self.episode.instruction_text,
+                len(self.actions),
+                views,
+                snap,
+            )
         if self.config.render:
             r = self.world.render_panorama(
                 pos, self.agent.heading, resolution=self.config.resolution, ids=False

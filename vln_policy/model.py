@@ -66,6 +66,7 @@ __all__ = [
     "CrossModalGraphEncoder",
     "PolicyModel",
     "path_branch_scores",
+    "stop_then_branch_log_probs",
     "soft_target_loss",
     "hard_target_loss",
     "nearest_candidate_target",
@@ -557,6 +558,50 @@ def path_branch_scores(
     base = torch.where(is_cand, logits, neg)
     out = base.scatter_reduce(1, index, src, reduce="amax", include_self=True)
     return torch.where(is_cand, out, neg)
+
+
+def stop_then_branch_log_probs(
+    logits: torch.Tensor, branch_logits: torch.Tensor, kinds: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """Action log-probabilities in which STOP competes with the candidates only.
+
+    ``P(STOP)`` is the softmax of STOP against the candidate nodes' own scores (one term per
+    candidate in every variant, however many lookahead nodes a candidate has); given a move,
+    the candidate is chosen by the softmax of the path-branch scores. For a map without
+    lookahead nodes this is exactly ``log_softmax(logits)`` (single-view is unchanged); with
+    them, lookahead nodes rank the candidates among themselves but cannot raise a move's
+    probability over STOP just by being many (the path-branch max over ``1 + k`` scores grows
+    with ``k``).
+
+    Args:
+        logits: ``[batch, 1 + n_nodes]`` (`PolicyOutput.logits`: STOP, then node scores).
+        branch_logits: ``[batch, 1 + n_nodes]`` (`PolicyOutput.branch_logits`).
+        kinds: ``[batch, n_nodes]`` `NodeKind` values.
+        mask: ``[batch, n_nodes]`` real nodes.
+
+    Returns:
+        ``[batch, 1 + n_nodes]`` log-probabilities (``-inf`` at non-candidates; a map without
+        candidates puts all mass on STOP). Usable wherever the branch logits are (their
+        ``log_softmax`` is themselves).
+    """
+    if logits.shape != branch_logits.shape or logits.shape[1] != kinds.shape[1] + 1:
+        raise ValueError(
+            f"branch_logits: expected the shape of logits {list(logits.shape)} = [batch, 1 + "
+            f"{kinds.shape[1]}], got {list(branch_logits.shape)}"
+        )
+    is_cand = (kinds.long() == int(NodeKind.CANDIDATE)) & mask.bool()
+    neg = torch.full_like(logits[:, 1:], -math.inf)
+    first = torch.cat([logits[:, :1], torch.where(is_cand, logits[:, 1:], neg)], dim=1)
+    first = torch.log_softmax(first, dim=1)
+    log_stop = first[:, :1]
+    any_cand = is_cand.any(dim=1, keepdim=True)
+    safe = torch.where(any_cand, first[:, 1:], torch.zeros_like(neg))
+    log_move = torch.logsumexp(safe, dim=1, keepdim=True)
+    branch = torch.where(is_cand, branch_logits[:, 1:], neg)
+    branch = torch.where(any_cand, branch, torch.zeros_like(neg))
+    choice = torch.log_softmax(branch, dim=1)
+    moves = torch.where(is_cand & any_cand, log_move + choice, neg)
+    return torch.cat([torch.where(any_cand, log_stop, torch.zeros_like(log_stop)), moves], 1)
 
 
 # ----------------------------------------------------------------------------- model

@@ -22,7 +22,11 @@ direction toward the node.
 
 A lookahead node's feature is the predicted (or real) view of its candidate's panorama that
 faces it; waypoints shorter than ``exclude_radius`` from the candidate, or that land within
-``exclude_radius`` of the agent, are dropped (they would merge with existing nodes).
+``exclude_radius`` of the agent, are dropped (they would merge with existing nodes). Lookahead
+nodes look forward: a waypoint more than ``max_turn`` from the candidate's direction of travel,
+or (``beyond_candidate``) no farther from the agent than its candidate, is dropped before the
+best ``max_lookahead`` are kept (the waypoint predictor's top openings of a candidate's
+panorama otherwise point back the way the agent came in most cases).
 """
 
 from __future__ import annotations
@@ -247,6 +251,8 @@ class _LookaheadRepresentation(CandidateRepresentation):
         threshold: float = 0.3,
         max_lookahead: int = 5,
         exclude_radius: float = 0.5,
+        max_turn: float = math.pi,
+        beyond_candidate: bool = False,
     ) -> None:
         """
         Args:
@@ -256,6 +262,9 @@ class _LookaheadRepresentation(CandidateRepresentation):
             threshold: heatmap score threshold of lookahead waypoints.
             max_lookahead: at most this many lookahead nodes per candidate.
             exclude_radius: metres; see the module docstring.
+            max_turn: radians in ``(0, pi]``: lookahead waypoints at most this far from the
+                candidate's direction of travel (``pi``: any direction).
+            beyond_candidate: keep only waypoints farther from the agent than their candidate.
         """
         if not callable(renderer):
             raise TypeError(f"renderer: expected a callable, got {type(renderer).__name__}")
@@ -271,6 +280,13 @@ class _LookaheadRepresentation(CandidateRepresentation):
             raise ValueError(
                 f"exclude_radius: expected a finite number >= 0, got {exclude_radius!r}"
             )
+        if not (isinstance(max_turn, (int, float)) and 0 < max_turn <= math.pi + 1e-12):
+            raise ValueError(f"max_turn: expected radians in (0, pi], got {max_turn!r}")
+        if not isinstance(beyond_candidate, bool):
+            raise TypeError(f"beyond_candidate: expected a bool, got {beyond_candidate!r}")
+        self.max_turn = float(max_turn)
+        self.beyond_candidate = beyond_candidate
+        self._forward_only = self.max_turn < math.pi or beyond_candidate
         self.renderer = renderer
         self.waypoints = waypoints
         self.threshold = float(threshold)
@@ -279,9 +295,8 @@ class _LookaheadRepresentation(CandidateRepresentation):
 
     def _predict_waypoints(self, depth: torch.Tensor) -> WaypointCandidates:
         if isinstance(self.waypoints, WaypointPredictor):
-            return self.waypoints.predict(
-                depth, max_candidates=self.max_lookahead, threshold=self.threshold
-            )
+            k = self.max_lookahead if not self._forward_only else max(self.max_lookahead, 5)
+            return self.waypoints.predict(depth, max_candidates=k, threshold=self.threshold)
         return self.waypoints(depth)
 
     def _represent(self, query: CandidateQuery, encoder: ViewSetEncoder) -> CandidateNodes:
@@ -319,10 +334,10 @@ class _LookaheadRepresentation(CandidateRepresentation):
         pano_mask = torch.ones(n, N_VIEWS, dtype=torch.bool, device=device)
         features = encoder(views, pano_mask, pano_angles)
 
-        wp = self._predict_waypoints(depth)
-        keep = wp.mask[:, : self.max_lookahead].to(device)
-        alpha = wp.angles[:, : self.max_lookahead].to(device).float()  # rel. candidate heading
-        r = wp.distances[:, : self.max_lookahead].to(device).float()
+        wp = self._predict_waypoints(depth)  # best first
+        keep = wp.mask.to(device)
+        alpha = wp.angles.to(device).float()  # relative to the candidate's heading
+        r = wp.distances.to(device).float()
         direction = headings[:, None] + alpha
         look_pos = positions[:, None, :] + torch.stack(
             [r * torch.cos(direction), r * torch.sin(direction), torch.zeros_like(r)], dim=-1
@@ -330,6 +345,16 @@ class _LookaheadRepresentation(CandidateRepresentation):
         agent = query.agent_position.float().to(device)
         far_from_agent = torch.linalg.vector_norm(look_pos[..., :2] - agent[:2], dim=-1)
         keep = keep & (r >= self.exclude_radius) & (far_from_agent >= self.exclude_radius)
+        if self.max_turn < math.pi:
+            keep = keep & (_wrap(alpha).abs() <= self.max_turn + 1e-6)
+        if self.beyond_candidate:
+            cand_r = torch.linalg.vector_norm(positions[:, :2] - agent[:2], dim=-1)
+            keep = keep & (far_from_agent > cand_r[:, None])
+        if self._forward_only:  # the best max_lookahead of the forward ones
+            keep = keep & (torch.cumsum(keep.long(), dim=1) <= self.max_lookahead)
+        else:  # the best max_lookahead, then the distance filters (as before the filters)
+            rank = torch.arange(keep.shape[1], device=device)[None]
+            keep = keep & (rank < self.max_lookahead)
         parent_grid = torch.arange(n, device=device)[:, None].expand_as(keep)
         parent = parent_grid[keep]
         a = alpha[keep]
@@ -346,7 +371,7 @@ class _LookaheadRepresentation(CandidateRepresentation):
             look_pos[keep],
             look_features,
             parent,
-            wp.scores[:, : self.max_lookahead].to(device)[keep],
+            wp.scores.to(device)[keep],
         )
 
 

@@ -16,12 +16,21 @@ holds the model, the optimiser and ``i``; so ``N`` iterations in one go and ``k`
 iterations when run with the same config (only ``variant`` differs).
 
 Multi-process: under ``torchrun`` (``WORLD_SIZE > 1``) a gloo (CPU) or nccl process group is
-set up; the gradients are averaged over ranks with ``all_reduce`` after every backward pass
-(data parallel, as DistributedDataParallel does), rank 0 writes checkpoints and logs.
+set up and the iteration's rollouts run inside ``torch.nn.parallel.DistributedDataParallel``
+(one forward = one iteration's episodes of this rank, so DDP averages the gradients over ranks
+in the backward pass); rank 0 writes checkpoints and logs.
+
+Fast training (``atlas``, ``controller="graph"``): the observations are read from a feature
+atlas (`hnr_taichi.atlas`, built with ``hnr-atlas`` for the training houses at the training
+resolution, with the ``view_depth`` store for the waypoint predictor) instead of rendered and
+CLIP-encoded, and the agent is placed at the chosen node along its geodesic instead of driven
+there action by action (`vln_policy.env`). Evaluation never reads the atlas and always runs the
+low-level controller.
 
 Run folder (``out``): ``config.json`` (resolved config, versions, git revision),
-``log.jsonl`` (one JSON object per iteration), ``checkpoint.pt`` (latest; atomic) and
-``policy.pt`` (final model).
+``log.jsonl`` (one JSON object per iteration), the same records as TensorBoard events in
+``tensorboard/`` (rank 0; ``tensorboard --logdir <out>``), ``checkpoint.pt`` (latest; atomic)
+and ``policy.pt`` (final model).
 
 Waypoint predictor (`train_waypoints`, `WaypointTrainConfig`): panoramas at random navigable
 points of the train houses, targets from the occupancy grid's free distance
@@ -36,6 +45,7 @@ import json
 import logging
 import math
 import os
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,8 +57,9 @@ import torch
 
 from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions
 from hnr_taichi.files import atomic_write_json, remove_stale_temporaries, trim_jsonl
+from hnr_taichi.runlog import SCHEMAS, TensorBoardLog
 from vln_policy.agent import VARIANTS, AgentConfig, LookaheadAgent, NavigationModels
-from vln_policy.env import EnvConfig, VLNEnv
+from vln_policy.env import CONTROLLERS, EnvConfig, VLNEnv
 from vln_policy.episodes import read_episodes
 from vln_policy.episodes.generator import world_for_scene
 from vln_policy.model import POLICY_MODEL_NAME, PolicyConfig, PolicyModel, save_policy
@@ -113,8 +124,13 @@ class PolicyTrainConfig:
     max_minutes: float | None = None  # wall-clock budget: checkpoint and stop when spent
     resume: bool = True  # continue from out/checkpoint.pt when it exists
     progress: bool = True  # tqdm progress bar (rank 0)
+    tensorboard: bool = True  # also write the log as TensorBoard events (out/tensorboard)
+    atlas: str | None = None  # feature atlas folder of the training houses (None: render live)
+    controller: str = "actions"  # "actions" (low-level controller) or "graph" (placed at nodes)
 
     def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller: expected one of {CONTROLLERS}, got {self.controller!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
         if self.target not in ("soft", "hard"):
@@ -235,14 +251,13 @@ class _Distributed:
             backend = "nccl" if torch.cuda.is_available() else "gloo"
             torch.distributed.init_process_group(backend)
 
-    def average_gradients(self, model: torch.nn.Module) -> None:
+    def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
+        """``module`` in DistributedDataParallel (itself on one process)."""
         if not self.enabled:
-            return
-        for p in model.parameters():
-            if p.grad is None:
-                p.grad = torch.zeros_like(p)
-            torch.distributed.all_reduce(p.grad)
-            p.grad /= self.world_size
+            return module
+        from torch.nn.parallel import DistributedDataParallel
+
+        return DistributedDataParallel(module)  # _Rollouts puts every parameter in the graph
 
     def broadcast(self, model: torch.nn.Module) -> None:
         if self.enabled:
@@ -259,6 +274,46 @@ class _Distributed:
     def barrier(self) -> None:
         if self.enabled:
             torch.distributed.barrier()
+
+
+class _Rollouts(torch.nn.Module):
+    """One iteration's training episodes as one module call (what DDP wraps): ``forward``
+    runs them with the agent and returns ``(results, loss_sum, n_terms)``."""
+
+    def __init__(self, policy: PolicyModel, agent: LookaheadAgent) -> None:
+        super().__init__()
+        self.policy = policy
+        self._agent = [agent]  # not a submodule
+
+    def forward(
+        self, envs: list[VLNEnv], teacher_probability: float, generator: torch.Generator
+    ) -> tuple[list[Any], torch.Tensor, int]:
+        results, loss_sum, n_terms = self._agent[0].run(
+            envs, train=True, teacher_probability=teacher_probability, generator=generator
+        )
+        # every parameter takes part in the graph (a zero term), so the gradient buckets of
+        # all ranks fill the same way whatever each rank's episodes used
+        loss_sum = loss_sum + 0.0 * sum(p.sum() for p in self.policy.parameters())
+        return results, loss_sum, n_terms
+
+
+_SCENE_NAME = re.compile(r"house_s(\d+)_r(\d+)$")
+
+
+def _atlas_house(scene: str, houses_dir: str | None) -> Any:
+    """The atlas house of an episode's scene: its spec file in ``houses_dir``, else the
+    generated house its name gives (``house_s<seed>_r<rooms>``)."""
+    from hnr_taichi.atlas import AtlasHouse
+
+    if houses_dir is not None and (Path(houses_dir) / f"{scene}.json").is_file():
+        return AtlasHouse(path=str(Path(houses_dir) / f"{scene}.json"))
+    m = _SCENE_NAME.match(scene)
+    if m is None:
+        raise ValueError(
+            f"atlas: no house spec {scene}.json in houses_dir={houses_dir!r} and {scene!r} is "
+            "not a generated house name"
+        )
+    return AtlasHouse(seed=int(m.group(1)), n_rooms=int(m.group(2)))
 
 
 def _save(path: Path, model: PolicyModel, optim: torch.optim.Optimizer, cfg, iteration: int):
@@ -296,6 +351,26 @@ def train_policy(
             worlds[scene] = world_for_scene(scene, cfg.houses_dir)
         return worlds[scene]
 
+    atlases: dict[str, Any] = {}
+
+    def atlas(scene: str):
+        if cfg.atlas is None:
+            return None
+        if scene not in atlases:
+            from hnr_taichi.atlas import HouseAtlas
+
+            entry = HouseAtlas.open_recorded(
+                cfg.atlas, _atlas_house(scene, cfg.houses_dir), cfg.clip, world=world(scene)
+            )
+            res = int(entry.manifest["provenance"]["settings"]["resolution"])
+            if res != cfg.resolution:
+                raise ValueError(
+                    f"atlas: entry {str(entry.entry)!r} holds {res} px views, training runs at "
+                    f"resolution={cfg.resolution} (the features must be the ones evaluation sees)"
+                )
+            atlases[scene] = entry
+        return atlases[scene]
+
     models = build_models(cfg.clip, cfg.waypoints, cfg.hnr)
     torch.manual_seed(cfg.seed)
     policy = PolicyModel(cfg.policy_config(models.clip))
@@ -319,7 +394,10 @@ def train_policy(
     if rank0:
         write_run_info(out, cfg, world_size=dist.world_size, n_train_episodes=len(ep_list))
     agent = LookaheadAgent(models, cfg.agent_config())
-    env_cfg = EnvConfig(resolution=cfg.resolution, render=True)
+    rollouts = dist.wrap(_Rollouts(policy, agent))
+    env_cfg = EnvConfig(
+        resolution=cfg.resolution, render=cfg.atlas is None, controller=cfg.controller
+    )
     bar = None
     if rank0 and cfg.progress:
         from tqdm import tqdm
@@ -333,6 +411,12 @@ def train_policy(
         dropped = trim_jsonl(log_path, lambda row: int(row.get("iteration", 0)) <= start)
         if dropped:
             logger.info("dropped %d rows of %s past iteration %d", dropped, log_path, start)
+    tb = TensorBoardLog(
+        out / "tensorboard",
+        SCHEMAS["policy"],
+        enabled=rank0 and cfg.tensorboard,
+        purge_step=start + 1,  # what a killed run logged past the checkpoint is hidden
+    )
     while iteration < cfg.iterations:
         t0 = time.perf_counter()
         rng = np.random.default_rng(_seed(cfg.seed, iteration, dist.rank))
@@ -340,8 +424,9 @@ def train_policy(
         envs = []
         for k in picks.tolist():
             ep = ep_list[k]
+            entry = atlas(ep.scene_id)  # a missing or stale atlas entry stops the run
             try:
-                envs.append(VLNEnv(world(ep.scene_id), ep, env_cfg))
+                envs.append(VLNEnv(world(ep.scene_id), ep, env_cfg, atlas=entry))
             except ValueError as exc:
                 logger.warning("skipping training episode %s: %s", ep.episode_id, exc)
         torch.manual_seed(_seed(cfg.seed, iteration, dist.rank, 1))
@@ -349,23 +434,26 @@ def train_policy(
         policy.train()
         p_teacher = cfg.teacher_probability(iteration)
         optim.zero_grad(set_to_none=True)
-        if envs:
-            results, loss_sum, n_terms = agent.run(
-                envs, train=True, teacher_probability=p_teacher, generator=gen
+        if not envs:
+            raise RuntimeError(
+                f"iteration {iteration}: none of the picked training episodes can run (see the "
+                "warnings above)"
             )
-            loss = loss_sum / max(n_terms, 1)
-            if loss.requires_grad:
-                loss.backward()
-        else:
-            results, loss = [], torch.zeros(())
-        dist.average_gradients(policy)
+        results, loss_sum, n_terms = rollouts(envs, p_teacher, gen)
+        # the mean over this rank's decisions; DDP averages the gradients over ranks
+        loss = loss_sum / max(n_terms, 1)
+        loss.backward()
         grad_norm = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip))
         optim.step()
         iteration += 1
         valid = [r.metrics for r in results if hasattr(r.metrics, "sr")]
         sr = float(np.mean([m.sr for m in valid])) if valid else 0.0
         spl = float(np.mean([m.spl for m in valid])) if valid else 0.0
-        loss_v, sr, spl = dist.mean([float(loss.detach()), sr, spl])
+        seconds = time.perf_counter() - t0
+        n_decisions = sum(len(r.steps) for r in results)
+        loss_v, sr, spl, eps_s, dec_s = dist.mean(
+            [float(loss.detach()), sr, spl, len(results) / seconds, n_decisions / seconds]
+        )
         row = {
             "iteration": iteration,
             "loss": loss_v,
@@ -373,11 +461,15 @@ def train_policy(
             "train_sr": sr,
             "train_spl": spl,
             "grad_norm": grad_norm,
-            "seconds": time.perf_counter() - t0,
+            "lr": float(optim.param_groups[0]["lr"]),
+            "episodes_per_s": eps_s * dist.world_size,
+            "decisions_per_s": dec_s * dist.world_size,
+            "seconds": seconds,
         }
         if rank0:
             with log_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
+            tb.write(row)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss_v:.3f}", sr=f"{sr:.2f}")
@@ -389,6 +481,7 @@ def train_policy(
         )
         if rank0 and (iteration % cfg.checkpoint_every == 0 or iteration == cfg.iterations):
             _save(ckpt_path, policy, optim, cfg, iteration)
+            tb.flush()
         if out_of_time:
             if rank0:
                 _save(ckpt_path, policy, optim, cfg, iteration)
@@ -401,6 +494,7 @@ def train_policy(
             break
     if bar is not None:
         bar.close()
+    tb.close()
     final = out / "policy.pt"
     if rank0:
         _save(final, policy, optim, cfg, iteration)
@@ -430,6 +524,7 @@ class WaypointTrainConfig:
     threshold: float = 0.3  # NMS threshold used for the recall
     max_minutes: float | None = None  # stop training when spent (the model is still saved)
     progress: bool = True  # tqdm progress bars
+    tensorboard: bool = True  # also write the log as TensorBoard events (out/tensorboard)
 
     def __post_init__(self) -> None:
         for name in (
@@ -527,6 +622,10 @@ def train_waypoints(config: WaypointTrainConfig) -> tuple[Path, dict[str, float]
     optim = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     log = (out / "log.jsonl").open("a")
+    # a new run in the same folder starts over: earlier events are hidden (purge from epoch 1)
+    tb = TensorBoardLog(
+        out / "tensorboard", SCHEMAS["waypoints"], enabled=cfg.tensorboard, purge_step=1
+    )
     t1 = time.perf_counter()
     n = len(d_tr)
     steps = 0
@@ -534,6 +633,7 @@ def train_waypoints(config: WaypointTrainConfig) -> tuple[Path, dict[str, float]
         model.train()
         order = torch.randperm(n, generator=gen)
         total = 0.0
+        t_epoch = time.perf_counter()
         for s in range(0, n, cfg.batch_size):
             idx = order[s : s + cfg.batch_size]
             depth = d_tr[idx].float()
@@ -548,15 +648,25 @@ def train_waypoints(config: WaypointTrainConfig) -> tuple[Path, dict[str, float]
             optim.step()
             total += float(loss.detach()) * len(idx)
             steps += 1
+        samples_per_s = n / max(1e-9, time.perf_counter() - t_epoch)
         val = evaluate_waypoints(model, d_va, f_va, cfg.threshold)
-        row = {"epoch": epoch + 1, "loss": total / n, **{f"val_{k}": v for k, v in val.items()}}
+        row = {
+            "epoch": epoch + 1,
+            "loss": total / n,
+            "lr": float(optim.param_groups[0]["lr"]),
+            "samples_per_s": samples_per_s,
+            **{f"val_{k}": v for k, v in val.items()},
+        }
         log.write(json.dumps(row) + "\n")
         log.flush()
+        tb.write(row)
+        tb.flush()
         logger.info("waypoints epoch %d: %s", epoch + 1, row)
         if cfg.max_minutes is not None and (time.perf_counter() - t1) / 60 >= cfg.max_minutes:
             logger.warning("max_minutes spent after epoch %d of %d", epoch + 1, cfg.epochs)
             break
     log.close()
+    tb.close()
     metrics = evaluate_waypoints(model, d_va, f_va, cfg.threshold)
     metrics.update(
         {

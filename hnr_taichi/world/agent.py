@@ -106,6 +106,26 @@ class Agent:
     def heading(self) -> float:
         return self._heading
 
+    def place(self, position: Any, heading: float) -> None:
+        """Put the agent at ``position`` ``[2|3]`` facing ``heading`` (a graph-level move:
+        no action is taken and no collision is checked on the way).
+
+        Raises:
+            ValueError: the point is not finite or not navigable, the heading not finite, or
+                the agent has already called STOP.
+        """
+        if self.stopped:
+            raise ValueError("position: the agent has already called STOP")
+        p = np.asarray(position, float).reshape(-1)
+        if p.shape not in ((2,), (3,)) or not np.isfinite(p).all():
+            raise ValueError(f"position: expected a finite point [2] or [3], got {p.tolist()}")
+        if not math.isfinite(float(heading)):
+            raise ValueError(f"heading: expected a finite angle, got {heading}")
+        if not self.grid.is_navigable(p):
+            raise ValueError(f"position: expected a navigable point, got {p.tolist()}")
+        self._xy = p[:2].copy()
+        self._heading = _wrap(float(heading))
+
     def step(self, action: Action | int) -> StepResult:
         """Apply one action. Raises ValueError for unknown actions or after STOP."""
         try:

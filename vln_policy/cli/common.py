@@ -44,6 +44,16 @@ RETIRED_AGENT_SETTINGS = {
 }
 
 
+#: agent settings added later, with the value that reproduces a checkpoint that predates them
+#: (the behaviour it was trained and evaluated with)
+LEGACY_AGENT_SETTINGS = {
+    "stop_against": "branch",
+    "lookahead_max_turn_deg": 180.0,
+    "lookahead_beyond_candidate": False,
+    "teacher_stop_when_no_closer": False,
+}
+
+
 def default_policy_path(variant: str) -> Path:
     """``assets/policy/policy_<variant>.pt``."""
     return ASSETS / "policy" / f"policy_{variant}.pt"
@@ -212,6 +222,9 @@ def load_setup(
                 "create it with the HNR pre-training command (hnr-pretrain)"
             )
     agent_kw = dict(meta.get("agent", {}))
+    if "agent" in meta:
+        for key, value in LEGACY_AGENT_SETTINGS.items():
+            agent_kw.setdefault(key, value)
     known = {f.name for f in dataclasses.fields(AgentConfig)}
     for key in sorted(set(agent_kw) - known):
         if key not in RETIRED_AGENT_SETTINGS:
