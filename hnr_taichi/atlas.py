@@ -254,8 +254,17 @@ class AtlasHouse:
     seed: int | None = None  # generated house seed (World.from_seed)
     n_rooms: int = 4  # rooms of a generated house, 2 to 8
     path: str | None = None  # a house spec .json or a mesh file (instead of seed)
+    up: str = "auto"  # a mesh file's up axis (World.from_file's ``up``: auto, z, y, -y, ...)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.up, str) or not self.up.strip():
+            raise ValueError(
+                f"up: expected an axis name such as 'auto', 'z' or 'y', got {self.up!r}"
+            )
+        if self.up != "auto" and (self.path is None or str(self.path).endswith(".json")):
+            raise ValueError(
+                f"up: only a mesh file's up axis can be given, got up={self.up!r} for {self})"
+            )
         if (self.seed is None) == (self.path is None):
             raise ValueError(
                 f"house: expected exactly one of seed or path, got seed={self.seed!r}, "
@@ -302,10 +311,16 @@ class AtlasHouse:
             raise ValueError(f"path: expected an existing house file, got {str(p)!r}")
         if p.suffix == ".json":
             return World.from_spec(load_house_spec(p), name=p.stem)
-        return World.from_file(p)
+        return World.from_file(p, up=self.up)
 
     def describe(self) -> dict[str, Any]:
-        return {"key": self.key, "seed": self.seed, "n_rooms": self.n_rooms, "path": self.path}
+        return {
+            "key": self.key,
+            "seed": self.seed,
+            "n_rooms": self.n_rooms,
+            "path": self.path,
+            "up": self.up,
+        }
 
 
 def _as_house(house: Any) -> AtlasHouse:

@@ -16,7 +16,8 @@ embeddings, RGB points) are the expensive part and are cached per viewpoint; the
 
 Runs as one process or under ``torchrun`` (DistributedDataParallel, gloo on the CPU): every rank
 walks its own houses, gradients are averaged. Checkpoints hold the model, the optimizer, the
-step and every rank's RNG and episode state, so ``resume`` continues exactly.
+step and every rank's RNG and episode state, so ``resume`` continues exactly. Rank 0 logs to
+``run_dir/log.jsonl`` and the same records as TensorBoard events in ``run_dir/tensorboard``.
 
 Example:
     >>> cfg = PretrainConfig(run_dir="runs/hnr", clip="random", steps=100)
@@ -47,6 +48,7 @@ from .checkpoint import git_revision, load_checkpoint, read_versions
 from .feature_cloud import FeatureCloud, RGBPointCloud, lift_features
 from .files import atomic_write_bytes, file_sha256, remove_stale_temporaries, trim_jsonl
 from .model import HNR, HNRConfig
+from .runlog import SCHEMAS, TensorBoardLog
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -105,6 +107,7 @@ class PretrainConfig:
     resume: bool = False  # continue from run_dir/checkpoint.pt (exactly)
     threads: int = 0  # torch threads per process (0: leave torch's default)
     progress: bool = True  # tqdm progress bar on rank 0 (command line only)
+    tensorboard: bool = True  # also write the log as TensorBoard events (run_dir/tensorboard)
 
     def __post_init__(self) -> None:
         if not isinstance(self.run_dir, str) or not self.run_dir:
@@ -687,6 +690,13 @@ def pretrain(
         dropped = trim_jsonl(log_path, lambda record: int(record.get("step", 0)) <= step)
         if dropped:
             logger.info("dropped %d records of %s past step %d", dropped, log_path, step)
+    # rank 0; what a killed session logged past the checkpoint is hidden, as in the JSONL
+    tb = TensorBoardLog(
+        run_dir / "tensorboard",
+        SCHEMAS["hnr"],
+        enabled=rank == 0 and cfg.tensorboard,
+        purge_step=step + 1,
+    )
     start_time = time.monotonic()
     window: dict[str, list[float]] = {}
     window_views = 0
@@ -751,22 +761,26 @@ def pretrain(
                 "views_per_s": window_views * world / max(1e-9, now - window_start),
                 "steps_per_s": len(window["total"]) / max(1e-9, now - window_start),
                 "n_points": batch.n_points,
+                "lr": float(optimizer.param_groups[0]["lr"]),
                 "elapsed_s": elapsed,
                 "rank": rank,
             }
             if rank == 0:
                 with open(log_path, "a", encoding="utf-8") as fh:
                     fh.write(json.dumps(record) + "\n")
+                tb.write(record)
             logger.info("step %d: %s", step, last)
             window, window_views, window_start = {}, 0, now
         if step % cfg.checkpoint_every == 0 or step == cfg.steps or over:
             _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world)
+            tb.flush()
         if over:
             stopped_by_budget = True
             logger.info("time budget of %s min reached at step %d", cfg.time_budget_min, step)
             break
     if step == 0:
         _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world)
+    tb.close()
     if world > 1:
         dist.barrier()
     return PretrainResult(

@@ -99,7 +99,7 @@ SCHEMAS: dict[str, LogSchema] = {
             "lr": "optim/lr",
             "views_per_s": "throughput/views_per_s",
             "steps_per_s": "throughput/steps_per_s",
-            "n_points": "train/n_points",
+            "n_points": "data/n_points",
         },
         elapsed_key="elapsed_s",
     ),

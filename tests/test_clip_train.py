@@ -245,6 +245,15 @@ def test_train_resume_is_exact(tmp_path):
     assert load_checkpoint(tmp_path / "split" / "checkpoint.pt").state["step"] == 3
     resumed = train(dataclasses.replace(split, resume=True))
     assert resumed["steps_done"] == 6
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    for run, evaluated in (("split", False), ("full", True)):
+        acc = EventAccumulator(str(tmp_path / run / "tensorboard"))
+        acc.Reload()
+        tags = set(acc.Tags()["scalars"])
+        assert {"loss/contrastive", "optim/lr", "throughput/images_per_s"} <= tags
+        assert [e.step for e in acc.Scalars("loss/contrastive")] == [1, 2, 3, 4, 5, 6]
+        assert ("eval/zero_shot_top1" in tags) == evaluated
     a = load_checkpoint(tmp_path / "full" / "checkpoint.pt").state
     b = load_checkpoint(tmp_path / "split" / "checkpoint.pt").state
     assert a["loss"] == b["loss"]

@@ -236,3 +236,40 @@ def test_shipped_val_unseen_loads_and_matches_its_houses():
         )
         end = gts.get(ep.episode_id).locations_array[-1]
         assert np.linalg.norm(end[:2] - ep.goal_position[:2]) <= 0.4
+
+
+def test_hidden_targets_are_absent_from_the_previous_panorama(world):
+    """With hidden_targets, only the turn node's (lookahead) panorama shows a named landmark,
+    and the stop object is out of sight of the node before the goal; re-rendering checks it."""
+    from collections import Counter
+
+    cfg = GeneratorConfig(seed=5, paths_per_house=4, hidden_targets=True)
+    split = generate_split([world], cfg, "val_unseen")
+    stats = split.stats()
+    assert stats["paths"] == 4
+    assert stats["landmark_in_previous_panorama_fraction"] == 0.0
+    assert stats["stop_object_in_last_panorama_fraction"] == 0.0
+    res = cfg.visibility_resolution
+    for p in split.paths:
+        ids = world.render_panorama(p.nodes[-2], 0.0, resolution=res).object_id
+        assert Counter(ids.reshape(-1).tolist()).get(p.stop_object, 0) == 0
+        for k, lm in zip(p.events, p.landmarks, strict=True):
+            if lm is None:
+                continue
+            before = world.render_panorama(p.nodes[k - 1], 0.0, resolution=res).object_id
+            here = world.render_panorama(p.nodes[k], 0.0, resolution=res).object_id
+            assert (before == lm).sum() == 0 and (here == lm).sum() >= cfg.min_visible_pixels
+    plain = generate_split([world], GeneratorConfig(seed=5, paths_per_house=4), "val_unseen")
+    assert plain.stats()["stop_object_in_last_panorama_fraction"] > 0.0  # the check can fail
+    with pytest.raises(TypeError, match="hidden_targets"):
+        GeneratorConfig(hidden_targets=1)
+
+
+def test_workers_give_the_same_split(world):
+    other = World.from_seed(SEED + 1, n_rooms=ROOMS, name=house_name(SEED + 1, ROOMS))
+    cfg = GeneratorConfig(seed=3, paths_per_house=2, instructions_per_path=1)
+    one = generate_split([world, other], cfg, "train")
+    two = generate_split([world, other], cfg, "train", workers=2)
+    assert _digest(two) == _digest(one)
+    with pytest.raises(ValueError, match="workers"):
+        generate_split([world], cfg, "train", workers=0)

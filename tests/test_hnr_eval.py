@@ -64,8 +64,8 @@ def test_eval_writes_json_and_png_with_all_bins(tmp_path):
     assert k_view["6"] is None and k_view["4"] == saved["view"]["hnr"]
     assert len(k_view["1"]) == 6
     assert saved["ablations"]["no_pos_embedding"]["view"] == saved["view"]["no_pos_embedding"]
-    with Image.open(out / "eval.png") as img:
-        assert img.size == (1000, 420) and img.mode == "RGB"
+    with Image.open(out / "eval.png") as img:  # matplotlib: view, region and K panels
+        assert img.format == "PNG" and img.size[0] > 1200 and img.size[1] > 400
 
 
 def test_eval_refuses_training_houses(tmp_path):

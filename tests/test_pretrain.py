@@ -123,6 +123,16 @@ def test_resume_continues_exactly(tmp_path, encoder):
         for line in (tmp_path / "half" / "log.jsonl").read_text().splitlines()
     ]
     assert steps == [1, 2, 3, 4]
+    # TensorBoard beside the JSONL: the same steps, once each, with lr and throughput
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "half" / "tensorboard"))
+    acc.Reload()
+    assert {"loss/total", "loss/region", "optim/lr", "throughput/views_per_s"} <= set(
+        acc.Tags()["scalars"]
+    )
+    assert [e.step for e in acc.Scalars("loss/total")] == [1, 2, 3, 4]
+    assert acc.Scalars("optim/lr")[0].value == pytest.approx(1e-3)
 
 
 def test_resume_without_checkpoint_is_an_error(tmp_path, encoder):

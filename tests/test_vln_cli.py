@@ -67,6 +67,7 @@ def _not_blank(path: Path) -> bool:
 def test_navigate_writes_map_and_cloud(setup, tmp_path, capsys):
     out = tmp_path / "nav"
     argv = [*_common(setup), "--episode-id", setup["ids"][0], "--out", str(out), "--quiet"]
+    argv += ["--panels", str(tmp_path / "panels")]
     assert navigate.main(argv) == 0
     text = capsys.readouterr().out
     assert "MISSING" in text and "vln-train waypoints" in text  # the fallback is named
@@ -76,6 +77,10 @@ def test_navigate_writes_map_and_cloud(setup, tmp_path, capsys):
     assert _not_blank(out / f"cloud_{eid}.png")
     summary = json.loads((out / f"navigate_{eid}.json").read_text())
     assert set(summary["metrics"]) == {"tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw"}
+    panels = sorted((tmp_path / "panels" / f"episode_{eid}").glob("decision_*.png"))
+    assert len(panels) == summary["n_decisions"] > 0
+    assert summary["panels"] == [str(p) for p in panels]
+    assert _not_blank(panels[0])
 
 
 def test_navigate_missing_episode_id(setup, tmp_path, capsys):
@@ -111,6 +116,7 @@ def test_evaluate_reports_broken_episode_and_finishes_the_rest(setup, tmp_path, 
     md = (out / "results.md").read_text()
     for col in ("TL", "NE", "OSR", "SR", "SPL", "nDTW", "SDTW", "s/step"):
         assert col in md
+    assert _not_blank(out / "results.png")  # SR / SPL / nDTW with their intervals
 
 
 def test_evaluate_rejects_bad_limit(setup, capsys):

@@ -80,6 +80,14 @@ def test_resume_gives_identical_parameters(data, tmp_path):
     rows = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2]
     assert all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)
+    # TensorBoard beside the JSONL; the resumed run has each iteration once
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "b" / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"loss/imitation", "optim/lr", "train/sr", "throughput/episodes_per_s"} <= tags
+    assert [e.step for e in acc.Scalars("loss/imitation")] == [1, 2]
 
 
 def test_policy_checkpoint_records_the_agent(data, tmp_path):

@@ -53,6 +53,7 @@ class AtlasCommand(AtlasConfig):
     seeds: str = "2000-2007"  # generated houses: "2000-2063", "2000,2005", or "" for none
     n_rooms: int = 4  # rooms of the generated houses (2 to 8)
     houses: tuple[str, ...] = ()  # house spec .json / mesh files to build as well
+    up: str = "auto"  # up axis of the mesh files in houses (auto, z, y, -y, ...)
     workers: int = 1  # worker processes (spawn), one house each at a time
     on_stale: str = "rebuild"  # an entry of another house / CLIP / settings: rebuild or refuse
     snap_samples: int = 2000  # random navigable poses per house for the snapping errors (0: none)
@@ -88,7 +89,9 @@ class AtlasCommand(AtlasConfig):
     def house_list(self) -> list[AtlasHouse]:
         """The generated houses of ``seeds`` and the files of ``houses``."""
         out = [AtlasHouse(seed=s, n_rooms=self.n_rooms) for s in parse_seeds(self.seeds)]
-        return out + [AtlasHouse(path=p) for p in self.houses]
+        return out + [
+            AtlasHouse(path=p, up="auto" if p.endswith(".json") else self.up) for p in self.houses
+        ]
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ with K neighbours runs with K' < K by treating the farther slots as missing (exa
 computes when fewer features are within the radius); K' > K needs a model trained with K'
 (``--k-checkpoints 6=path``) and is reported as null otherwise.
 
-Writes ``eval.json`` and ``eval.png`` (PIL) in ``--out``.
+Writes ``eval.json`` and ``eval.png`` (matplotlib) in ``--out``.
 
 Example::
 
@@ -407,74 +407,13 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- plot
 
-_COLOURS = {
-    "hnr": (200, 30, 30),
-    "nearest_view": (30, 90, 200),
-    "mean_embedding": (90, 90, 90),
-    "no_pos_embedding": (230, 140, 0),
-}
-
 
 def plot_png(result: dict[str, Any], path: str | Path) -> Path:
-    """Line plot (PIL) of per-bin view and region cosine similarity, one panel each."""
-    from PIL import Image, ImageDraw
+    """Line plots (matplotlib, `hnr_taichi.plots.hnr_eval_figure`) of the per-bin view and
+    region cosine similarity of every method, and of the K ablation, with a legend each."""
+    from hnr_taichi.plots import hnr_eval_figure, save_figure
 
-    width, height, pad = 1000, 420, 60
-    img = Image.new("RGB", (width, height), "white")
-    draw = ImageDraw.Draw(img)
-    panels = (("view", "future-view embedding"), ("region", "region (crop) embedding"))
-    panel_w = (width - pad) // 2
-    values = [
-        v
-        for key, _ in panels
-        for name in _COLOURS
-        for v in (result[key].get(name) or [])
-        if v is not None
-    ]
-    lo = min(values + [0.0]) if values else 0.0
-    lo = math.floor(lo * 10) / 10
-    hi = 1.0
-    bins = result["bins"]
-    for p, (key, title) in enumerate(panels):
-        x0 = pad + p * panel_w
-        x1 = x0 + panel_w - pad
-        y0, y1 = pad, height - pad
-        draw.rectangle([x0, y0, x1, y1], outline="black")
-        draw.text((x0, 15), f"cosine similarity: {title}", fill="black")
-        for t in range(6):
-            v = lo + (hi - lo) * t / 5
-            y = y1 - (y1 - y0) * t / 5
-            draw.line([x0 - 4, y, x0, y], fill="black")
-            draw.text((x0 - 40, y - 6), f"{v:.2f}", fill="black")
-
-        def xy(i: int, v: float, x0: int = x0, x1: int = x1, y0: int = y0, y1: int = y1):
-            x = x0 + (x1 - x0) * (i + 0.5) / len(bins)
-            y = y1 - (y1 - y0) * (v - lo) / max(1e-9, hi - lo)
-            return x, y
-
-        for i, name in enumerate(bins):
-            x, _ = xy(i, lo)
-            draw.text((x - 10, y1 + 8), f"{name} m", fill="black")
-        shown = [name for name in _COLOURS if result[key].get(name)]
-        for name in shown:
-            colour = _COLOURS[name]
-            pts = [xy(i, v) for i, v in enumerate(result[key][name]) if v is not None]
-            if len(pts) > 1:
-                draw.line(pts, fill=colour, width=3)
-            for x, y in pts:
-                draw.ellipse([x - 4, y - 4, x + 4, y + 4], fill=colour)
-        lx, ly = x0 + 10, y1 - 10 - 16 * len(shown)  # legend: bottom left, on white
-        draw.rectangle([lx - 4, ly - 4, lx + 150, y1 - 6], fill="white", outline="gray")
-        for name in shown:
-            colour = _COLOURS[name]
-            draw.line([lx, ly + 6, lx + 20, ly + 6], fill=colour, width=3)
-            draw.text((lx + 25, ly), name, fill=colour)
-            ly += 16
-        draw.text((x0 + (x1 - x0) // 2 - 80, y1 + 28), "distance of the candidate", fill="black")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img.save(path)
-    return path
+    return save_figure(hnr_eval_figure(result), path)
 
 
 def _table(result: dict[str, Any]) -> str:

@@ -1,16 +1,22 @@
-"""``hnr-viz``: pictures of houses, panoramas, feature clouds and RGB point clouds.
+"""``hnr-viz``: pictures of houses, panoramas, feature clouds, RGB point clouds and training
+curves.
 
-Headless by default (open3d offscreen renderer to PNG); ``--show`` opens the interactive open3d
-window instead.
+Headless by default (open3d offscreen renderer and matplotlib's Agg to PNG); ``--show`` opens
+the interactive open3d window instead. ``log`` draws a run's ``log.jsonl`` (any of the
+trainings: CLIP, HNR, policy, waypoints) and, with ``--tensorboard``, converts it into
+TensorBoard events (for runs made before the trainings wrote them).
 
 Examples::
 
     hnr-viz demo --seed 0 --rooms 6 --out viz/          # house, map, panorama, both clouds
     hnr-viz house --seed 3 --rooms 4 --out viz/house.png
     hnr-viz house --mesh assets/simple_room.glb --out viz/simple_room.png
+    hnr-viz map --mesh scans/stage.glb --up y --out viz/stage_map.png   # a y-up file
     hnr-viz map --seed 3 --rooms 4 --out viz/map.png
     hnr-viz panorama --seed 3 --rooms 4 --out viz/pano.png
     hnr-viz cloud viz/feature_cloud.npz --out viz/cloud.png   # FeatureCloud or RGBPointCloud
+    hnr-viz log runs/hnr                                  # -> runs/hnr/curves.png
+    hnr-viz log runs/hnr --tensorboard                    # + runs/hnr/tensorboard/ events
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ try:  # open3d needs system libraries (libusb, libgomp, EGL / Vulkan): report wh
     from hnr_taichi import geometry
     from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud, lift_features
     from hnr_taichi.world import World
+    from hnr_taichi.world.up_axis import UP_HELP, up_argument
     from hnr_taichi.world.visualize import (
         OffscreenUnavailableError,
         mesh_to_open3d,
@@ -38,7 +45,6 @@ try:  # open3d needs system libraries (libusb, libgomp, EGL / Vulkan): report wh
         points_to_spheres,
         render_scene_png,
         show,
-        top_down_map,
     )
 except ImportError as _exc:  # pragma: no cover (depends on the machine)
     _IMPORT_ERROR: ImportError | None = _exc
@@ -52,6 +58,7 @@ def _add_world_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="house generator seed")
     p.add_argument("--rooms", type=int, default=4, help="number of rooms (2-8)")
     p.add_argument("--mesh", type=Path, default=None, help="load this mesh file instead")
+    p.add_argument("--up", type=up_argument, default="auto", help="--mesh: " + UP_HELP)
 
 
 def _add_view_args(p: argparse.ArgumentParser) -> None:
@@ -64,7 +71,7 @@ def _add_view_args(p: argparse.ArgumentParser) -> None:
 
 def _world(args: argparse.Namespace) -> World:
     if args.mesh is not None:
-        return World.from_file(args.mesh)
+        return World.from_file(args.mesh, up=args.up)
     return World.from_seed(args.seed, args.rooms)
 
 
@@ -97,12 +104,39 @@ def cmd_house(args: argparse.Namespace) -> None:
 
 
 def cmd_map(args: argparse.Namespace) -> None:
+    from hnr_taichi.plots import save_figure, world_map_figure
+
     world = _world(args)
     path = _demo_path(world, np.random.default_rng(args.seed)) if args.path else None
-    img = top_down_map(world, path=path, pixels_per_metre=args.ppm)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    img.save(args.out)
+    save_figure(world_map_figure(world, path, args.ppm, title=world.name), args.out)
     print(f"wrote {args.out}")
+
+
+def cmd_log(args: argparse.Namespace) -> None:
+    from hnr_taichi.plots import save_figure, training_log_figure
+    from hnr_taichi.runlog import (
+        SCHEMAS,
+        clean_records,
+        detect_schema,
+        jsonl_to_tensorboard,
+        log_series,
+        read_log,
+    )
+
+    path = args.run if args.run.is_file() else args.run / "log.jsonl"
+    records = read_log(path)
+    schema = SCHEMAS[args.kind] if args.kind else detect_schema(records)
+    kept, resumes = clean_records(records, schema)
+    series = log_series(kept, schema)
+    title = f"{path.parent} ({schema.name} training, {len(kept)} records)"
+    out = args.out if args.out is not None else path.parent / "curves.png"
+    save_figure(training_log_figure(series, schema.step_key, title, resumes), out)
+    print(f"wrote {out} ({len(series)} curves)")
+    if args.tensorboard:
+        tb_dir, n = jsonl_to_tensorboard(path, args.tb_dir, schema, overwrite=args.overwrite)
+        print(
+            f"wrote {n} records as TensorBoard events to {tb_dir} (tensorboard --logdir {tb_dir})"
+        )
 
 
 def cmd_panorama(args: argparse.Namespace) -> None:
@@ -174,7 +208,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
             panorama_strip(res.rgb, res.depth).save(out / "panorama.png")
     cloud.save(out / "feature_cloud.npz")
     rgb_cloud.save(out / "rgb_cloud.npz")
-    top_down_map(world, path=path).save(out / "map.png")
+    from hnr_taichi.plots import save_figure, world_map_figure
+
+    save_figure(world_map_figure(world, path, title=world.name), out / "map.png")
     lifted = path + [0, 0, 0.1]
     view = {"width": args.width, "height": args.height}
     zmax = world.floor_z + 2.0  # hide ceiling points: the pictures look from above
@@ -232,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("map", help="top-down map PNG (rooms, objects, navigable region)")
     _add_world_args(p)
     p.add_argument("--path", action="store_true", help="draw a random shortest path")
-    p.add_argument("--ppm", type=float, default=40.0, help="pixels per metre")
+    p.add_argument("--ppm", type=float, default=80.0, help="pixels per metre of the map")
     p.add_argument("--out", type=Path, default=Path("outputs/map.png"))
     p.set_defaults(func=cmd_map)
 
@@ -249,6 +285,31 @@ def build_parser() -> argparse.ArgumentParser:
     _add_view_args(p)
     p.add_argument("--out", type=Path, default=Path("outputs/cloud.png"))
     p.set_defaults(func=cmd_cloud)
+
+    p = sub.add_parser(
+        "log", help="training curves of a run's log.jsonl (and TensorBoard events from it)"
+    )
+    p.add_argument("run", type=Path, help="run folder with log.jsonl, or the JSONL file")
+    p.add_argument("--out", type=Path, default=None, help="PNG (default: <run>/curves.png)")
+    p.add_argument(
+        "--kind",
+        choices=("clip", "hnr", "policy", "waypoints"),
+        default=None,
+        help="which training wrote the log (default: detected from its fields)",
+    )
+    p.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also convert the log into TensorBoard events (runs made before the trainings "
+        "wrote them)",
+    )
+    p.add_argument(
+        "--tb-dir", type=Path, default=None, help="events folder (default: <run>/tensorboard)"
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the event files already in --tb-dir"
+    )
+    p.set_defaults(func=cmd_log)
 
     p = sub.add_parser("demo", help="walk a path: panorama, map, both clouds, house PNGs")
     _add_world_args(p)
@@ -273,10 +334,10 @@ def _import_error_message(exc: ImportError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    if _IMPORT_ERROR is not None:  # pragma: no cover (depends on the machine)
+    args = build_parser().parse_args(argv)
+    if _IMPORT_ERROR is not None and args.command != "log":  # pragma: no cover (the machine)
         print(_import_error_message(_IMPORT_ERROR), file=sys.stderr)
         return 2
-    args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
@@ -286,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     except OffscreenUnavailableError as exc:
         print(f"hnr-viz: {exc}", file=sys.stderr)
         return 2
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, FileNotFoundError) as exc:
         print(f"hnr-viz: error: {exc}", file=sys.stderr)
         return 1
     return 0

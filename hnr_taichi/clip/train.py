@@ -14,7 +14,9 @@ Pipeline (``scripts/train_synthetic_clip.py train / eval / export``, over :func:
    warm-up and cosine decay, bf16 autocast where the CPU has bf16 matrix instructions (fp32
    master weights), atomic checkpoints through :func:`hnr_taichi.save_checkpoint` every
    ``checkpoint_every`` steps; ``resume`` continues bit-exactly (every random draw is a
-   function of the seed and the step). The result is exported with
+   function of the seed and the step). It logs to ``<run_dir>/log.jsonl`` and the same records
+   (and the zero-shot scores at the end) as TensorBoard events in ``<run_dir>/tensorboard``.
+   The result is exported with
    :func:`hnr_taichi.clip.save_clip` (loadable with ``load_clip(path)``, or as ``"synthetic"``
    from ``assets/clip/synthetic_clip.pt``).
 3. **Evaluation** (:func:`evaluate_zero_shot`): zero-shot naming of the main object of crops of
@@ -55,6 +57,7 @@ from hnr_taichi.clip.configs import build_clip_model, synthetic_clip_config
 from hnr_taichi.clip.encoder import ClipEncoder, bf16_supported
 from hnr_taichi.clip.weights import load_clip, save_clip, synthetic_clip_path
 from hnr_taichi.files import atomic_open, atomic_write_bytes
+from hnr_taichi.runlog import SCHEMAS, TensorBoardLog, clip_eval_scalars
 
 __all__ = [
     "OBJECT_TEMPLATES",
@@ -350,6 +353,7 @@ class TrainConfig:
     threads: int = 0  # torch threads (0 = leave as is)
     max_train_samples: int = 0  # use at most this many training samples (0 = all; tests)
     evaluate: bool = True  # run the zero-shot evaluation after training
+    tensorboard: bool = True  # also write the log as TensorBoard events (<run_dir>/tensorboard)
 
     def __post_init__(self) -> None:
         if not isinstance(self.data, DataConfig):
@@ -1205,6 +1209,10 @@ def train(
         )
 
     log_path = run_dir / "log.jsonl"
+    # a resumed run hides what a killed session logged past the checkpoint
+    tb = TensorBoardLog(
+        run_dir / "tensorboard", SCHEMAS["clip"], enabled=cfg.tensorboard, purge_step=step + 1
+    )
     start = time.perf_counter()
     window_t, window_n = time.perf_counter(), 0
     loss_value = float("nan")
@@ -1269,9 +1277,11 @@ def train(
             if step % cfg.log_every == 0 or step == cfg.steps:
                 log.write(json.dumps(record) + "\n")
                 log.flush()
+                tb.write(record)
                 window_t, window_n = time.perf_counter(), 0
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save(step, loss_value)
+                tb.flush()
             if progress is not None:
                 progress(record)
         if stopped_early:
@@ -1318,6 +1328,8 @@ def train(
             k: report["colour_category"][k] for k in ("top1", "colour_given_category_top1")
         }
         summary["zero_shot"]["room"] = {k: report["room"][k] for k in ("top1", "n")}
+        tb.scalars(step, clip_eval_scalars(summary["zero_shot"]))
+    tb.close()
     _write_text_atomic(run_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
     return summary
 

@@ -25,10 +25,20 @@ from hnr_taichi.world.houses import (
 from hnr_taichi.world.mesh import MeshData, load_mesh, mesh_data_from_trimesh
 from hnr_taichi.world.navigation import OccupancyGrid, estimate_floor_height
 from hnr_taichi.world.render import Renderer, RenderResult
+from hnr_taichi.world.up_axis import (
+    UP_AXES,
+    UpAxisChoice,
+    detect_up_axis,
+    floor_footprints,
+    parse_up,
+    rotate_mesh,
+    up_rotation,
+)
 from hnr_taichi.world.world import World
 
 __all__ = [
     "ROOM_TYPES",
+    "UP_AXES",
     "Action",
     "Agent",
     "AgentState",
@@ -43,16 +53,22 @@ __all__ = [
     "Renderer",
     "Room",
     "StepResult",
+    "UpAxisChoice",
     "World",
     "assets_dir",
     "build_house_mesh",
     "cached_house",
+    "detect_up_axis",
     "estimate_floor_height",
+    "floor_footprints",
     "generate_house",
     "load_catalog",
     "load_house_spec",
     "load_mesh",
     "mesh_data_from_trimesh",
+    "parse_up",
+    "rotate_mesh",
     "save_house",
+    "up_rotation",
     "validate_spec",
 ]

@@ -22,6 +22,15 @@ from hnr_taichi.world.houses import (
 from hnr_taichi.world.mesh import MeshData, load_mesh, mesh_data_from_trimesh
 from hnr_taichi.world.navigation import AGENT_HEIGHT, AGENT_RADIUS, CELL_SIZE, OccupancyGrid
 from hnr_taichi.world.render import Renderer, RenderResult
+from hnr_taichi.world.up_axis import (
+    MIN_FLOOR_AREA,
+    detect_up_axis,
+    floor_footprints,
+    no_floor_message,
+    rotate_mesh,
+    up_label,
+    up_rotation,
+)
 
 __all__ = ["World"]
 
@@ -35,10 +44,12 @@ class World:
     mesh; a ``.json`` house spec with the same stem is picked up) or the constructor.
 
     Args:
-        mesh: the triangles.
+        mesh: the triangles (world frame: z up, metres).
         spec: the house spec when the mesh is a generated house (gives room ids and floor 0).
         name: a label for logs and file names.
         cell_size, agent_radius, agent_height: occupancy grid parameters.
+        source: the mesh file it was read from (named in errors), if any.
+        up: which axis of that file became world +z (``"+z"``, ``"+y"``, ``"matrix ..."``).
     """
 
     def __init__(
@@ -49,12 +60,16 @@ class World:
         cell_size: float = CELL_SIZE,
         agent_radius: float = AGENT_RADIUS,
         agent_height: float = AGENT_HEIGHT,
+        source: str | None = None,
+        up: str = "+z",
     ):
         if not isinstance(mesh, MeshData):
             raise TypeError(f"mesh: expected a MeshData, got {type(mesh).__name__}")
         self.mesh = mesh
         self.spec = spec
         self.name = name
+        self.source = source
+        self.up = up
         if spec is not None:
             mesh.face_room = face_rooms(mesh, spec)
         self.renderer = Renderer(mesh)
@@ -86,16 +101,68 @@ class World:
 
     @classmethod
     def from_file(
-        cls, path: str | Path, spec: str | Path | HouseSpec | None = None, **kw: Any
+        cls,
+        path: str | Path,
+        spec: str | Path | HouseSpec | None = None,
+        up: Any = "auto",
+        **kw: Any,
     ) -> World:
-        """Load any trimesh-readable mesh; ``spec`` (or ``<stem>.json`` beside it) is optional."""
+        """Load any trimesh-readable mesh; ``spec`` (or ``<stem>.json`` beside it) is optional.
+
+        Args:
+            path: the mesh file (.glb, .gltf, .obj, .ply, ...).
+            spec: the house spec of a generated house (default: ``<stem>.json`` beside it).
+            up: which axis of the file is up (:mod:`hnr_taichi.world.up_axis`): ``"auto"``
+                (default: with a house spec z, the project's frame; glTF files +Y, by their
+                specification, unless the upward-facing footprint says z; other formats by
+                that footprint), a signed axis name (``"z"``, ``"y"``, ``"-y"``, ``"x"``, ...)
+                or a rotation matrix ``[3, 3]`` with ``world = R @ file``.
+            **kw: ``name`` and the constructor's grid parameters.
+
+        Raises:
+            ValueError: the file cannot be read, ``up`` is not a valid value, a house spec's
+                mesh is given another up than z, or no floor faces up in the chosen
+                orientation (the message names the file and suggests ``--up``).
+        """
         p = Path(path)
         data = load_mesh(p)
         if spec is None and p.with_suffix(".json").is_file() and p.suffix != ".json":
             spec = p.with_suffix(".json")
         if spec is not None and not isinstance(spec, HouseSpec):
             spec = load_house_spec(spec)
-        return cls(data, spec, name=kw.pop("name", p.stem), **kw)
+        auto = isinstance(up, str) and up.strip().lower() == "auto"
+        if auto and spec is not None:
+            label = "+z"  # a generated house: the project's own frame
+        elif auto:
+            choice = detect_up_axis(data, p)
+            data, label = rotate_mesh(data, choice.rotation), choice.up
+        else:
+            rotation = up_rotation(up)
+            label = up_label(rotation)
+            if spec is not None and label != "+z":
+                raise ValueError(
+                    f"up: expected 'auto' or 'z' for the generated house {str(p)!r} (its spec "
+                    f"is z up), got {up_label(up)!r}"
+                )
+            turned = rotate_mesh(data, rotation)
+            if spec is None:
+                chosen = floor_footprints(turned, ("+z",))["+z"]
+                if chosen < MIN_FLOOR_AREA:
+                    raise ValueError(no_floor_message(data, p, _file_axis(rotation)))
+                others = floor_footprints(data, ("+z", "+y"))
+                best = max(others, key=others.get)
+                if others[best] > 4.0 * chosen:
+                    logger.warning(
+                        "%s: loaded with up %s, whose upward-facing footprint is %.1f m^2, but "
+                        "the file's %s axis has %.1f m^2: is --up right? (--up auto decides)",
+                        p,
+                        label,
+                        chosen,
+                        best,
+                        others[best],
+                    )
+            data = turned
+        return cls(data, spec, name=kw.pop("name", p.stem), source=str(p), up=label, **kw)
 
     # ------------------------------------------------------------------ navigability
     @property
@@ -104,14 +171,29 @@ class World:
         if self._grid is None:
             cell, radius, height = self._grid_args
             floor_z = 0.0 if self.spec is not None else None
-            self._grid = OccupancyGrid.from_mesh(
-                self.mesh,
-                cell_size=cell,
-                agent_radius=radius,
-                agent_height=height,
-                floor_z=floor_z,
-                scene=self.renderer.scene,
-            )
+            try:
+                self._grid = OccupancyGrid.from_mesh(
+                    self.mesh,
+                    cell_size=cell,
+                    agent_radius=radius,
+                    agent_height=height,
+                    floor_z=floor_z,
+                    scene=self.renderer.scene,
+                )
+            except ValueError as exc:
+                if self.source is None or "floor" not in str(exc):
+                    raise
+                raise ValueError(
+                    f"{self.source!r} (loaded with up {self.up}): {exc}; pass --up (up=...) "
+                    "with the file's up axis"
+                ) from exc
+            if self.source is not None and self._grid.area == 0.0:
+                logger.warning(
+                    "%s (loaded with up %s): no navigable floor found; is its up axis right? "
+                    "(--up)",
+                    self.source,
+                    self.up,
+                )
         return self._grid
 
     @property
@@ -217,3 +299,10 @@ class World:
     ) -> RenderResult:
         """Views at arbitrary camera-to-world poses ``[n, 4, 4]``."""
         return self.renderer.render(poses, resolution, resolution, hfov_deg, ids=ids)
+
+
+def _file_axis(rotation: np.ndarray) -> str:
+    """The signed file axis that ``rotation`` turns into world +z (its nearest one)."""
+    up = np.asarray(rotation, np.float64)[2]  # world z = row 2 . file coordinates
+    k = int(np.argmax(np.abs(up)))
+    return ("+" if up[k] > 0 else "-") + "xyz"[k]

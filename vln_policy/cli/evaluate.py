@@ -37,6 +37,14 @@ Examples::
     vln-eval --merge outputs/eval_sv outputs/eval_hnr --out outputs/eval
     vln-eval --variants single_view --instructions swapped --out outputs/eval_sv_swapped
     vln-eval --merge outputs/eval_sv outputs/eval_sv_swapped --out outputs/eval_instructions
+    vln-eval --episodes mine.json.gz --scenes-dir my_meshes/ --up y --variants single_view
+
+Episode files from elsewhere: ``--scenes-dir`` loads each episode's scene from a folder of mesh
+files (``<scene>.glb``, .gltf, .obj, .ply; ``--up`` gives their up axis, auto by default). The
+nDTW reference is the dense ground-truth file (``--ground-truth``, default
+``<episodes>_gt.json.gz`` beside the episode file); episodes without one get the reference
+VLN-CE's ground truth is built from, the agent's walk along the geodesic path through the
+reference points at its forward step (the generator's construction of the shipped files).
 """
 
 from __future__ import annotations
@@ -57,11 +65,11 @@ from vln_policy.agent import VARIANTS
 from vln_policy.cli.common import (
     ASSETS,
     DEFAULT_EPISODES,
-    DEFAULT_GROUND_TRUTH,
     DEFAULT_HOUSES,
     add_model_arguments,
     load_setup,
 )
+from vln_policy.cli.scenes import References, SceneWorlds, add_scene_arguments, find_ground_truth
 from vln_policy.episodes.r2r import Episode
 from vln_policy.episodes.swap import (
     DEFAULT_MIN_GOAL_DISTANCE,
@@ -115,8 +123,16 @@ class RunSpec:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vln-eval", description=__doc__.split("\n")[0])
     p.add_argument("--episodes", type=Path, default=DEFAULT_EPISODES, help="R2R-CE episode file")
-    p.add_argument("--ground-truth", type=Path, default=None, help="dense ground-truth file")
+    p.add_argument(
+        "--ground-truth",
+        type=Path,
+        default=None,
+        help="dense ground-truth file for nDTW (default: <episodes>_gt.json.gz beside the "
+        "episode file; episodes without a record get the geodesic path through their "
+        "reference points at the agent's forward step)",
+    )
     p.add_argument("--houses-dir", type=Path, default=DEFAULT_HOUSES, help="house specs folder")
+    add_scene_arguments(p)
     p.add_argument(
         "--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS), help="variants to run"
     )
@@ -444,14 +460,14 @@ def _run_spec(
             results.append(ep)
             continue
         try:
-            if ep.scene_id not in worlds:
-                from vln_policy.episodes.generator import world_for_scene
-
-                worlds[ep.scene_id] = world_for_scene(ep.scene_id, args.houses_dir)
-            gt = gts.get(ep.episode_id) if gts is not None and ep.episode_id in gts else None
-            ready.append(VLNEnv(worlds[ep.scene_id], ep, env_cfg, ground_truth=gt))
+            world = worlds.get(ep.scene_id)
+            gt = gts.get(ep, world)
+            ready.append(VLNEnv(world, ep, env_cfg, ground_truth=gt))
         except (ValueError, FileNotFoundError) as exc:
-            results.append(vm.EpisodeFailure(ep.episode_id, f"cannot start: {exc}"))
+            msg = str(exc)
+            if str(args.episodes) not in msg:
+                msg = f"{args.episodes}: {msg}"
+            results.append(vm.EpisodeFailure(ep.episode_id, f"cannot start: {msg}"))
             if bar is not None:
                 bar.update(1)
 
@@ -592,11 +608,11 @@ def _main(args) -> int:
         episodes = episodes[i::n]
     # donors come from the whole file, so every shard and subset sees the same mapping
     swap = swap_instructions(eps, swap_cfg) if swap_cfg is not None else None
-    gt_path = args.ground_truth
-    if gt_path is None and args.episodes == DEFAULT_EPISODES:
-        gt_path = DEFAULT_GROUND_TRUTH
-    gts = read_ground_truth(gt_path) if gt_path is not None and gt_path.is_file() else None
+    gt_path = find_ground_truth(args.episodes, args.ground_truth)
+    gts = References(read_ground_truth(gt_path) if gt_path is not None else None)
+    worlds = SceneWorlds(args.houses_dir, args.scenes_dir, args.up, args.episodes)
     specs, notes = _specs(args)
+    notes.append(gts.note(gt_path, args.episodes))
     if args.label is not None:
         if len(specs) != 1:
             raise ValueError(f"--label: expected one configuration to label, got {len(specs)}")
@@ -610,7 +626,6 @@ def _main(args) -> int:
     ]
     for n in notes:
         print(n)
-    worlds: dict[str, Any] = {}
     rows = []
     for spec in specs:
         bar = None
@@ -645,7 +660,8 @@ def _main(args) -> int:
 
 
 def _write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: int) -> None:
-    """``out/results.json`` and ``out/results.md`` (atomic), and the table on stdout."""
+    """``out/results.json``, ``out/results.md`` and the plot ``out/results.png`` (atomic), and
+    the table on stdout."""
     from hnr_taichi.files import atomic_write_bytes, atomic_write_json
 
     rows = report["configurations"]
@@ -695,6 +711,14 @@ def _write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: i
     if instr:
         print(instr)
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+    try:
+        from hnr_taichi.plots import save_figure
+        from vln_policy.plots import navigation_results_figure
+
+        fig = navigation_results_figure(display_order(rows), report["paired_differences"])
+        print(f"wrote {save_figure(fig, out / 'results.png')}")
+    except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # the numbers are written
+        logger.warning("results.png not drawn: %s", exc)
 
 
 def _parse_shard(text: str) -> tuple[int, int]:

@@ -1,16 +1,22 @@
 """``vln-navigate``: run one VLN episode with the lookahead policy and draw it.
 
 On the shipped default (the first val_unseen episode in assets/episodes, the checkpoints in
-assets/) it runs the episode with a progress bar, prints TL, NE, OSR, SR, SPL, nDTW, SDTW,
-and writes a top-down map PNG (agent path, candidates, lookahead nodes, goal) and an open3d
-PNG of the episode's feature cloud. A missing checkpoint is named, with the command that
-creates it, and replaced by a clearly reported fallback.
+assets/) it runs the episode with a progress bar over its decisions (out of the decision
+budget), prints TL, NE, OSR, SR, SPL, nDTW, SDTW, and writes a top-down map PNG (start, goal
+and success radius, reference path, agent path, decision points, candidates, lookahead nodes,
+with a legend and the instruction) and an open3d PNG of the episode's feature cloud. With
+``--panels DIR`` it also writes one picture per decision (observed panorama, the candidates'
+real and predicted views side by side, the policy's probabilities, the map so far). A missing
+checkpoint is named, with the command that creates it, and replaced by a clearly reported
+fallback.
 
 Examples::
 
     vln-navigate
     vln-navigate --episode-id 17 --variant gt_lookahead --out outputs/nav17
+    vln-navigate --variant hnr_lookahead --panels outputs/panels
     vln-navigate --episodes my.json.gz --house my_house.glb --policy runs/p/policy.pt
+    vln-navigate --episodes my.json.gz --scenes-dir my_meshes/ --up y
 """
 
 from __future__ import annotations
@@ -28,11 +34,12 @@ from hnr_taichi.files import atomic_write_json
 from vln_policy.agent import VARIANTS, EpisodeResult
 from vln_policy.cli.common import (
     DEFAULT_EPISODES,
-    DEFAULT_GROUND_TRUTH,
     DEFAULT_HOUSES,
     add_model_arguments,
     load_setup,
 )
+from vln_policy.cli.progress import DecisionProgress, end_reason
+from vln_policy.cli.scenes import References, add_scene_arguments, find_ground_truth
 
 __all__ = ["main", "build_parser", "draw_map", "draw_cloud"]
 
@@ -44,12 +51,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--ground-truth",
         type=Path,
         default=None,
-        help="dense ground-truth file for nDTW (default: <episodes>_gt.json.gz when present)",
+        help="dense ground-truth file for nDTW (default: <episodes>_gt.json.gz when present; "
+        "else the geodesic path through the reference points at the agent's forward step)",
     )
     p.add_argument("--episode-id", default=None, help="episode id (default: the first one)")
     p.add_argument(
         "--houses-dir", type=Path, default=DEFAULT_HOUSES, help="folder of house specs / meshes"
     )
+    add_scene_arguments(p)
     p.add_argument(
         "--house",
         type=Path,
@@ -66,6 +75,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_model_arguments(p)
     p.add_argument("--out", type=Path, default=Path("outputs/navigate"), help="output folder")
     p.add_argument("--no-cloud", action="store_true", help="skip the feature cloud picture")
+    p.add_argument(
+        "--panels",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write a picture per decision to DIR/episode_<id>/: the observed panorama, each "
+        "candidate's real and predicted views side by side, the policy's probabilities and "
+        "the map so far (slower: renders the candidates' views)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
@@ -76,49 +94,33 @@ def _load_world(args, episode):
     from vln_policy.episodes.generator import world_for_scene
 
     if args.house is None:
-        return world_for_scene(episode.scene_id, args.houses_dir)
+        return world_for_scene(episode.scene_id, args.houses_dir, args.scenes_dir, args.up)
     if not args.house.is_file():
         raise FileNotFoundError(f"--house: expected an existing mesh or spec, got {args.house}")
     if args.house.suffix == ".json":
         return World.from_spec(load_house_spec(args.house), name=args.house.stem)
-    return World.from_file(args.house)
+    return World.from_file(args.house, up=args.up)
 
 
-def draw_map(world, result: EpisodeResult, episode, path: Path) -> Path:
-    """Top-down map: path (red), candidates (orange), lookahead nodes (purple), visited
-    decision points (black), goal (magenta, ring = success radius) and the reference path
-    (dashed grey)."""
-    from PIL import ImageDraw
+def draw_map(
+    world,
+    result: EpisodeResult,
+    episode,
+    path: Path,
+    success_distance: float = 3.0,
+    variant: str | None = None,
+    max_decisions: int | None = None,
+) -> Path:
+    """Top-down map PNG (matplotlib, `vln_policy.plots.episode_map_figure`): start, goal and
+    success radius, reference path, agent path, numbered decision points, candidates and
+    lookahead nodes, with a legend, labels placed without overlap and the instruction."""
+    from hnr_taichi.plots import save_figure
+    from vln_policy.plots import episode_map_figure
 
-    from hnr_taichi.world.visualize import top_down_map
-
-    ppm = 40.0
-    cands = [s.candidates for s in result.steps if len(s.candidates)]
-    cand = np.concatenate(cands) if cands else None
-    img = top_down_map(world, path=result.trajectory, candidates=cand, pixels_per_metre=ppm)
-    draw = ImageDraw.Draw(img, "RGBA")
-    grid = world.occupancy
-    h_px = img.size[1]
-
-    def px(p):
-        q = (np.asarray(p, float)[..., :2] - grid.origin) * ppm
-        return [(float(a), float(h_px - b)) for a, b in np.atleast_2d(q)]
-
-    ref = episode.reference_path_array if len(episode.reference_path) else None
-    if ref is not None and len(ref) > 1:
-        draw.line(px(ref), fill=(90, 90, 90, 160), width=2)
-    for s in result.steps:
-        for x, y in px(s.lookahead) if len(s.lookahead) else []:
-            draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=(150, 60, 200, 220))
-        x, y = px(s.position)[0]
-        draw.rectangle([x - 3, y - 3, x + 3, y + 3], fill=(0, 0, 0, 255))
-    gx, gy = px(episode.goal_position)[0]
-    r = 3.0 * ppm
-    draw.ellipse([gx - r, gy - r, gx + r, gy + r], outline=(200, 0, 160, 255), width=2)
-    draw.ellipse([gx - 6, gy - 6, gx + 6, gy + 6], fill=(200, 0, 160, 255))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img.save(path)
-    return path
+    fig = episode_map_figure(
+        world, episode, result, success_distance, variant=variant, max_decisions=max_decisions
+    )
+    return save_figure(fig, path)
 
 
 def draw_cloud(cloud_npz: Path, path: Path, floor_z: float, trajectory: np.ndarray) -> Path:
@@ -189,16 +191,8 @@ def _run(args, t_start: float) -> int:
         episode = next(iter(episodes))
     else:
         episode = episodes.get(args.episode_id)
-    gt_path = args.ground_truth
-    if gt_path is None:
-        cand = args.episodes.with_name(args.episodes.name.replace(".json.gz", "_gt.json.gz"))
-        gt_path = cand if cand.is_file() and cand != args.episodes else None
-        if gt_path is None and args.episodes == DEFAULT_EPISODES:
-            gt_path = DEFAULT_GROUND_TRUTH
-    gt = None
-    if gt_path is not None and Path(gt_path).is_file():
-        gts = read_ground_truth(gt_path)
-        gt = gts.get(episode.episode_id) if episode.episode_id in gts else None
+    gt_path = find_ground_truth(args.episodes, args.ground_truth)
+    refs = References(read_ground_truth(gt_path) if gt_path is not None else None)
     variant = args.variant
     if variant == "auto":
         variant = _auto_variant(args.policy)
@@ -216,23 +210,28 @@ def _run(args, t_start: float) -> int:
     for note in setup.notes:
         print(note)
     world = _load_world(args, episode)
+    gt = refs.get(episode, world)
+    if refs.n_built:
+        print(refs.note(gt_path, args.episodes))
     env = VLNEnv(world, episode, EnvConfig(resolution=112), ground_truth=gt)
     agent = LookaheadAgent(setup.models, setup.config, keep_cloud=not args.no_cloud)
     t_load = time.perf_counter() - t_start
     print(f"episode {episode.episode_id} in {world.name} ({variant}): {episode.instruction_text}")
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
+    budget = setup.config.max_decisions
+    bar = DecisionProgress(budget, enabled=not args.quiet)
+    panels = None
+    if args.panels is not None:
+        from vln_policy.panels import DecisionPanels
 
-        bar = tqdm(total=setup.config.max_decisions, desc="navigating", unit="step")
+        panels = DecisionPanels(
+            args.panels, setup.models, variant, success_distance=env.config.success_distance
+        )
 
-    def progress(step: int, n_active: int) -> None:
-        if bar is not None:
-            bar.update(1)
+    def progress(decision: int, n_active: int) -> None:
+        bar.update(decision, n_active, actions=len(env.actions))
 
-    result = agent.run([env], progress=progress)[0]
-    if bar is not None:
-        bar.close()
+    result = agent.run([env], progress=progress, on_decision=panels)[0]
+    bar.close(len(result.steps), end_reason(result.steps, budget))
     m = result.metrics
     if hasattr(m, "as_dict"):
         vals = m.as_dict()
@@ -247,8 +246,18 @@ def _run(args, t_start: float) -> int:
         vals = {}
         print(f"episode failed: {m.reason}")
     args.out.mkdir(parents=True, exist_ok=True)
-    map_png = draw_map(world, result, episode, args.out / f"map_{episode.episode_id}.png")
+    map_png = draw_map(
+        world,
+        result,
+        episode,
+        args.out / f"map_{episode.episode_id}.png",
+        env.config.success_distance,
+        variant,
+        budget,
+    )
     print(f"wrote {map_png}")
+    if panels is not None:
+        print(f"wrote {len(panels.written)} decision panels to {args.panels}")
     cloud_png = None
     if not args.no_cloud:
         if result.cloud is None or len(result.cloud) == 0:
@@ -279,6 +288,7 @@ def _run(args, t_start: float) -> int:
         "notes": setup.notes,
         "map_png": str(map_png),
         "cloud_png": str(cloud_png) if cloud_png else None,
+        "panels": [str(p) for p in panels.written] if panels is not None else [],
     }
     atomic_write_json(args.out / f"navigate_{episode.episode_id}.json", summary, indent=2)
     print(

@@ -38,10 +38,12 @@ from typing import Any
 
 import numpy as np
 
-from hnr_taichi.world import Action, Agent, HouseObject, World, assets_dir, load_house_spec
+from hnr_taichi.world import HouseObject, World, assets_dir, load_house_spec
 from vln_policy.episodes.r2r import ACTIONS, Episode, Goal, GroundTruth
+from vln_policy.episodes.reference import walk_reference
 
 __all__ = [
+    "MESH_SUFFIXES",
     "GeneratedPath",
     "GeneratedSplit",
     "GeneratorConfig",
@@ -50,6 +52,7 @@ __all__ = [
     "generate_split",
     "house_name",
     "load_templates",
+    "scene_mesh_path",
     "world_for_scene",
 ]
 
@@ -79,6 +82,9 @@ class GeneratorConfig:
     min_visible_pixels: int = 4  # pixels an object needs to count as visible in a render
     max_attempts: int = 40  # tries per path before the generator gives up on it
     gt_tolerance: float = 0.2  # the ground-truth walker reaches each node within this (m)
+    hidden_targets: bool = False  # landmarks and the stop object hidden from the previous
+    # node's full panorama (only lookahead at the next node shows them); False: the landmark is
+    # only preferred absent from the single view toward the turn node (the shipped sets)
     templates: str | None = None  # template JSON path (None: assets/instruction_templates.json)
 
     def __post_init__(self) -> None:
@@ -109,6 +115,8 @@ class GeneratorConfig:
                 f"min_geodesic, max_geodesic: expected 4 <= min < max <= 20 m, got "
                 f"{self.min_geodesic}, {self.max_geodesic}"
             )
+        if not isinstance(self.hidden_targets, bool):
+            raise TypeError(f"hidden_targets: expected a bool, got {self.hidden_targets!r}")
         lo, hi = self.stop_distance
         if not 0 < lo < hi:
             raise ValueError(f"stop_distance: expected 0 < low < high, got {self.stop_distance}")
@@ -184,15 +192,58 @@ def house_name(seed: int, n_rooms: int) -> str:
 _NAME = re.compile(r"house_s(-?\d+)_r(\d+)")
 
 
-def world_for_scene(scene_id: str, houses_dir: str | Path | None = None) -> World:
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
+"""Mesh files a scenes folder may hold (any trimesh-readable format loads; these are looked up)."""
+
+
+def scene_mesh_path(scene_id: str, scenes_dir: str | Path) -> Path:
+    """The mesh file of ``scene_id`` in a folder of meshes.
+
+    Tried in order: ``<scenes_dir>/<scene_id>`` (an R2R-CE id such as ``mp3d/X/X.glb``), its
+    file name alone, then ``<stem><suffix>`` and ``<stem>/<stem><suffix>`` for each of
+    :data:`MESH_SUFFIXES`.
+
+    Raises:
+        ValueError: the folder does not exist or holds no such file (naming both).
+    """
+    d = Path(scenes_dir)
+    if not d.is_dir():
+        raise ValueError(f"scenes_dir: expected an existing folder of meshes, got {str(d)!r}")
+    name = Path(scene_id).name
+    stem = name
+    for suffix in (*MESH_SUFFIXES, ".json"):
+        stem = stem.removesuffix(suffix)
+    tried = [d / scene_id, d / name]
+    for suffix in MESH_SUFFIXES:
+        tried += [d / f"{stem}{suffix}", d / stem / f"{stem}{suffix}"]
+    for path in tried:
+        if path.is_file() and path.suffix.lower() != ".json":
+            return path
+    raise ValueError(
+        f"scene_id {scene_id!r}: expected a mesh file {stem}.glb, .gltf, .obj or .ply in the "
+        f"scenes folder {str(d)!r} (or {stem}/{stem}.glb there), found none"
+    )
+
+
+def world_for_scene(
+    scene_id: str,
+    houses_dir: str | Path | None = None,
+    scenes_dir: str | Path | None = None,
+    up: object = "auto",
+) -> World:
     """The world of an episode's ``scene_id``.
 
-    Looks for ``<houses_dir>/<stem>.json`` (a house spec, mesh rebuilt in memory) or
+    With ``scenes_dir``: the mesh file :func:`scene_mesh_path` finds there (a ``<stem>.json``
+    house spec beside it is picked up), loaded with ``up`` (:meth:`World.from_file`).
+    Otherwise looks for ``<houses_dir>/<stem>.json`` (a house spec, mesh rebuilt in memory) or
     ``<stem>.glb``; otherwise regenerates ``house_s<seed>_r<n>`` from its seed.
 
     Raises:
-        ValueError: the scene cannot be found or parsed.
+        ValueError: the scene cannot be found or parsed (the message names the scene id and
+            the folder or file).
     """
+    if scenes_dir is not None:
+        return World.from_file(scene_mesh_path(scene_id, scenes_dir), up=up)
     stem = Path(scene_id).name
     for suffix in (".json", ".glb"):
         stem = stem.removesuffix(suffix)
@@ -201,12 +252,12 @@ def world_for_scene(scene_id: str, houses_dir: str | Path | None = None) -> Worl
         if (d / f"{stem}.json").is_file():
             return World.from_spec(load_house_spec(d / f"{stem}.json"), name=stem)
         if (d / f"{stem}.glb").is_file():
-            return World.from_file(d / f"{stem}.glb")
+            return World.from_file(d / f"{stem}.glb", up=up)
     m = _NAME.fullmatch(stem)
     if m is None:
         raise ValueError(
             f"scene_id: expected a house spec in {houses_dir} or a name 'house_s<seed>_r<n>', "
-            f"got {scene_id!r}"
+            f"got {scene_id!r} (a folder of mesh files: --scenes-dir)"
         )
     return World.from_seed(int(m.group(1)), n_rooms=int(m.group(2)), name=stem)
 
@@ -230,6 +281,9 @@ class GeneratedPath:
     lookahead: tuple[bool, ...]  # per named landmark: absent from the previous node's view
     visible_after: tuple[bool, ...]  # per named landmark: visible from the node after the turn
     stop_in_last_view: bool  # the stop object shows in the view from the last node but one
+    stop_in_last_panorama: bool  # ... anywhere in the full panorama of the last node but one
+    landmark_in_previous_panorama: tuple[bool, ...]  # per named landmark: anywhere in the
+    # full panorama of the node before its turn node
     distractors: int  # named objects (landmarks and stop) whose category occurs elsewhere
     stop_object: int  # object id of the stop place
     instructions: tuple[str, ...]  # the instructions
@@ -251,6 +305,8 @@ class GeneratedSplit:
         n_la = sum(sum(p.lookahead) for p in self.paths)
         n_after = sum(sum(p.visible_after) for p in self.paths)
         n_stop = sum(p.stop_in_last_view for p in self.paths)
+        n_stop_pano = sum(p.stop_in_last_panorama for p in self.paths)
+        n_lm_pano = sum(sum(p.landmark_in_previous_panorama) for p in self.paths)
         n_named = n_lm + len(self.paths)
         n_dis = sum(p.distractors for p in self.paths)
         words = [len(e.instruction_text.split()) for e in self.episodes]
@@ -265,6 +321,10 @@ class GeneratedSplit:
             "landmark_visible_after_fraction": n_after / n_lm if n_lm else 0.0,
             "named_objects_with_distractor_fraction": n_dis / n_named if n_named else 0.0,
             "stop_object_in_last_view_fraction": n_stop / len(self.paths) if self.paths else 0.0,
+            "stop_object_in_last_panorama_fraction": (
+                n_stop_pano / len(self.paths) if self.paths else 0.0
+            ),
+            "landmark_in_previous_panorama_fraction": n_lm_pano / n_lm if n_lm else 0.0,
             "mean_words": float(np.mean(words)) if words else 0.0,
             "mean_geodesic_m": float(np.mean(geo)) if geo else 0.0,
             "mean_nodes": float(np.mean([len(p.nodes) for p in self.paths])) if geo else 0.0,
@@ -399,22 +459,10 @@ def _sample_path(
 
 
 def _walk(world: World, nodes: np.ndarray, yaw: float, tol: float) -> tuple[np.ndarray, list[int]]:
-    """Dense ground truth: follow the nodes with the agent; locations after every FORWARD."""
-    from vln_policy.env import actions_to_target  # env imports this package's r2r module
-
-    agent = Agent(world.occupancy, nodes[0], yaw)
-    locs = [agent.position]
-    actions: list[int] = []
-    for target in nodes[1:]:
-        trace: list[np.ndarray] = []
-        for a, pos in zip(
-            actions_to_target(agent, world, target, tolerance=tol, trace=trace), trace, strict=True
-        ):
-            actions.append(int(a))
-            if a == Action.FORWARD:
-                locs.append(pos)
-    actions.append(int(Action.STOP))
-    return np.asarray(locs), actions
+    """Dense ground truth: follow the nodes with the agent; locations after every FORWARD
+    (`vln_policy.episodes.reference.walk_reference`, which also builds the nDTW reference of
+    episode files that come without ground truth)."""
+    return walk_reference(world, nodes, yaw, tol)
 
 
 def _choose_landmark(
@@ -439,6 +487,8 @@ def _choose_landmark(
         if dist > cfg.landmark_radius:
             continue
         in_view_before = toward[k - 1].get(oid, 0) >= cfg.min_visible_pixels
+        if cfg.hidden_targets and pano[k - 1].get(oid, 0) > 0:
+            continue  # seen from the node before: no lookahead needed to find it
         visible_after = pano[k + 1].get(oid, 0) >= cfg.min_visible_pixels
         score = (
             2.0 * (not in_view_before)
@@ -507,6 +557,9 @@ def _make_path(
     yaws = [_heading(nodes[k], nodes[k + 1]) for k in range(len(nodes) - 1)]
     views = world.render_views(nodes[:-1], yaws, resolution=res).object_id
     toward = [_visible_counts(v) for v in views]
+    stop_in_last_panorama = pano[-2].get(stop_object, 0) > 0
+    if cfg.hidden_targets and stop_in_last_panorama:
+        return None  # the stop object would be seen before the last move
     thr = math.radians(cfg.turn_threshold_deg)
     turn_angles = [_wrap(yaws[k] - yaws[k - 1]) for k in range(1, len(nodes) - 1)]
     turns = [_direction_word(a, thr, math.pi + 1) for a in turn_angles]
@@ -521,6 +574,7 @@ def _make_path(
     landmarks: list[int | None] = []
     lookahead: list[bool] = []
     after: list[bool] = []
+    before_pano: list[bool] = []
     used = {stop_object}
     for j, k in enumerate(chosen):
         # only the first event is named by a landmark (keeps instructions near 25 words)
@@ -531,6 +585,7 @@ def _make_path(
             used.add(lm)
             lookahead.append(la)
             after.append(pano[k + 1].get(lm, 0) >= cfg.min_visible_pixels)
+            before_pano.append(pano[k - 1].get(lm, 0) > 0)
         landmarks.append(lm)
         entered = None
         if rooms[k + 1] != rooms[k] and rooms[k + 1] >= 0:
@@ -562,6 +617,8 @@ def _make_path(
         lookahead=tuple(lookahead),
         visible_after=tuple(after),
         stop_in_last_view=toward[-1].get(stop_object, 0) >= cfg.min_visible_pixels,
+        stop_in_last_panorama=stop_in_last_panorama,
+        landmark_in_previous_panorama=tuple(before_pano),
         distractors=sum(index.has_distractor[o] for o in used),
         stop_object=stop_object,
         instructions=tuple(texts),
@@ -614,26 +671,62 @@ def generate_house_episodes(
     return paths
 
 
+def _house_worker(
+    spec: Any, name: str, config: GeneratorConfig, split: str, key: int
+) -> list[GeneratedPath]:
+    """One house's paths in a worker process (one thread: the workers share the cores)."""
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    world = World.from_spec(spec, name=name)
+    return generate_house_episodes(world, config, split, key)
+
+
 def generate_split(
     worlds: list[World],
     config: GeneratorConfig,
     split: str,
     house_keys: list[int] | None = None,
     progress: Any = None,
+    workers: int = 1,
 ) -> GeneratedSplit:
     """Episodes of one split over ``worlds`` (scene ids are the worlds' names).
 
     Episode ids are consecutive integers from 1 (as strings); the instructions of one path
     share a trajectory id. ``house_keys`` (default: each spec's seed) select the random
     streams; ``progress(world_name, n_paths)`` is called after each house when given.
+    ``workers > 1`` generates the houses in that many processes (each house's paths depend
+    only on the config, the split and its key, so the split is the same for any count).
     """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
     templates = load_templates(config.templates)
     keys = house_keys or [int(w.spec.seed or 0) if w.spec else 0 for w in worlds]
     if len(keys) != len(worlds):
         raise ValueError(f"house_keys: expected {len(worlds)} keys, got {len(keys)}")
+    for w in worlds:
+        if w.spec is None:
+            raise ValueError(f"worlds: expected generated houses with a spec, got {w.name!r}")
     out = GeneratedSplit()
-    for world, key in zip(worlds, keys, strict=True):
-        paths = generate_house_episodes(world, config, split, key, templates)
+    if workers > 1 and len(worlds) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(
+            min(workers, len(worlds)), mp_context=mp.get_context("spawn")
+        ) as pool:
+            futures = [
+                pool.submit(_house_worker, w.spec, w.name, config, split, key)
+                for w, key in zip(worlds, keys, strict=True)
+            ]
+            per_house = [f.result() for f in futures]
+    else:
+        per_house = None
+    for h, (world, key) in enumerate(zip(worlds, keys, strict=True)):
+        if per_house is not None:
+            paths = per_house[h]
+        else:
+            paths = generate_house_episodes(world, config, split, key, templates)
         out.failed_paths += config.paths_per_house - len(paths)
         for p in paths:
             out.paths.append(p)

@@ -71,6 +71,14 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type) -> None:
         if f.name in ("stop_distance", "templates"):
             continue
         default = f.default
+        if isinstance(default, bool):
+            parser.add_argument(
+                "--" + f.name.replace("_", "-"),
+                action=argparse.BooleanOptionalAction,
+                default=default,
+                dest=f.name,
+            )
+            continue
         parser.add_argument(
             "--" + f.name.replace("_", "-"), type=type(default), default=default, dest=f.name
         )
@@ -82,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS))
     p.add_argument("--templates", type=str, default=None, help="instruction template JSON")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--workers", type=int, default=1, help="houses generated in parallel")
     _add_fields(p, GeneratorConfig)
     _add_fields(p, DatasetConfig)
     return p
@@ -149,7 +158,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not args.quiet:
                 print(f"[{split}] {name}: {n} paths", flush=True)
 
-        result = generate_split(worlds, gcfg, split, seeds, progress)
+        try:
+            result = generate_split(worlds, gcfg, split, seeds, progress, workers=args.workers)
+        except ValueError as exc:
+            print(f"make-episodes: error: {exc}", file=sys.stderr)
+            return 2
         for path in (
             write_episodes(out / f"{split}.json.gz", result.episodes),
             write_ground_truth(out / f"{split}_gt.json.gz", result.ground_truth),
