@@ -8,7 +8,7 @@ from PIL import Image
 from hnr_taichi.cli.viz import main
 from hnr_taichi.feature_cloud import FeatureCloud
 from hnr_taichi.world import World, generate_house
-from hnr_taichi.world.visualize import _explain, panorama_strip, render_scene_png, top_down_map
+from hnr_taichi.world.visualize import _explain, panorama_strip, render_scene_png
 
 
 @pytest.fixture(scope="module")
@@ -44,18 +44,6 @@ def test_missing_library_message():
     msg = _explain(RuntimeError("Failed to load vulkan library!"))
     assert "libvulkan1" in msg and "mesa-vulkan-drivers" in msg
     assert "libegl1" in _explain(RuntimeError("EGL: cannot open display"))
-
-
-def test_top_down_map(world):
-    start, goal = world.sample_navigable_point(np.random.default_rng(0), 2)
-    path = world.shortest_path(start, goal)
-    img = np.asarray(top_down_map(world, path=path, pixels_per_metre=30))
-    assert img.shape[2] == 3
-    grid = world.occupancy
-    assert img.shape[0] == pytest.approx(grid.shape[1] * 0.05 * 30, abs=2)
-    red = (img[..., 0] > 200) & (img[..., 1] < 60) & (img[..., 2] < 60)
-    assert red.sum() > 10  # the path is drawn
-    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 20  # rooms, objects, labels
 
 
 def test_panorama_strip(world):

@@ -1,10 +1,9 @@
-"""Pictures of worlds and clouds: headless open3d renderings and top-down maps (PIL).
+"""Pictures of worlds and clouds: headless open3d renderings and panorama strips.
 
 - :func:`render_scene_png`: open3d ``OffscreenRenderer`` (headless; EGL / Vulkan software
   rendering) of point clouds, meshes, a path and candidate points to a PNG, from a given or an
   automatic viewpoint. :func:`show` opens the interactive open3d window instead.
-- :func:`top_down_map`: rooms, objects with labels, the navigable region and a path, drawn with
-  numpy and PIL (no matplotlib).
+- top-down maps are matplotlib figures: :func:`hnr_taichi.plots.world_map_figure`.
 - :func:`panorama_strip`: the 12 views of a panorama side by side.
 """
 
@@ -16,7 +15,7 @@ from typing import Any
 
 import numpy as np
 import open3d as o3d
-from PIL import Image, ImageDraw
+from PIL import Image
 
 from hnr_taichi.files import atomic_open
 from hnr_taichi.world.mesh import MeshData
@@ -29,7 +28,6 @@ __all__ = [
     "points_to_spheres",
     "render_scene_png",
     "show",
-    "top_down_map",
 ]
 
 logger = logging.getLogger(__name__)
@@ -235,61 +233,3 @@ def panorama_strip(rgb: np.ndarray, depth: np.ndarray | None = None) -> Image.Im
         g = np.where(valid, 215.0 * (1.0 - np.clip(d / far, 0, 1)) + 40, 0).astype(np.uint8)
         rows.append(np.repeat(np.concatenate(list(g), axis=1)[..., None], 3, axis=2))
     return Image.fromarray(np.concatenate(rows, axis=0))
-
-
-def top_down_map(
-    world: Any,
-    path: Any = None,
-    candidates: Any = None,
-    pixels_per_metre: float = 40.0,
-    labels: bool = True,
-) -> Image.Image:
-    """A top-down map of a :class:`~hnr_taichi.world.World`: navigable region, room floors,
-    walls (blocked cells), objects with category labels, an optional path ``[n, 2|3]`` (red,
-    start green, end blue) and candidate points ``[m, 2|3]`` (orange)."""
-    grid = world.occupancy
-    nx, ny = grid.shape
-    # grid picture, x to the right, y up
-    base = np.full((ny, nx, 3), 255, np.uint8)
-    blocked = ~grid.free.T[::-1]
-    base[blocked] = (60, 60, 60)
-    free_not_nav = (grid.free & ~grid.navigable).T[::-1]
-    base[free_not_nav] = (200, 200, 200)
-    scale = pixels_per_metre * grid.cell_size
-    img = Image.fromarray(base).resize(
-        (max(1, int(nx * scale)), max(1, int(ny * scale))), Image.NEAREST
-    )
-    draw = ImageDraw.Draw(img, "RGBA")
-    h_px = img.size[1]
-
-    def to_px(xy: np.ndarray) -> list[tuple[float, float]]:
-        q = (np.asarray(xy, float)[..., :2] - grid.origin) * pixels_per_metre
-        return [(float(a), float(h_px - b)) for a, b in np.atleast_2d(q)]
-
-    spec = getattr(world, "spec", None)
-    if spec is not None:
-        for room in spec.rooms:
-            poly = to_px(np.asarray(room.polygon))
-            draw.polygon(poly, fill=tuple(room.floor_colour) + (70,))
-            c = np.asarray(room.polygon, float).mean(0)
-            if labels:
-                draw.text(to_px(c)[0], f"{room.type} {room.id}", fill=(0, 0, 0, 255), anchor="mm")
-        for obj in spec.objects:
-            poly = to_px(obj.footprint())
-            draw.polygon(poly, fill=tuple(obj.rgb) + (230,), outline=(0, 0, 0, 255))
-            if labels:
-                ctr = to_px(np.asarray(obj.position[:2]))[0]
-                draw.text(ctr, obj.category, fill=(0, 0, 0, 255), anchor="mm")
-    if path is not None:
-        pts = to_px(np.asarray(path, float))
-        if len(pts) > 1:
-            draw.line(pts, fill=(220, 30, 30, 255), width=3)
-        r = 5
-        for (x, y), col in ((pts[0], (30, 170, 30, 255)), (pts[-1], (30, 60, 220, 255))):
-            draw.ellipse([x - r, y - r, x + r, y + r], fill=col)
-    if candidates is not None:
-        for x, y in to_px(np.asarray(candidates, float)):
-            draw.ellipse(
-                [x - 4, y - 4, x + 4, y + 4], fill=(250, 140, 0, 255), outline=(0, 0, 0, 255)
-            )
-    return img
