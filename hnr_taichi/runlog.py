@@ -108,6 +108,7 @@ SCHEMAS: dict[str, LogSchema] = {
         "iteration",
         {
             "loss": "loss/imitation",
+            "match_loss": "loss/instruction_match",
             "lr": "optim/lr",
             "grad_norm": "optim/grad_norm",
             "teacher_probability": "optim/teacher_probability",

@@ -344,3 +344,37 @@ def test_two_process_ddp_training_stays_in_sync(train_root, tmp_path):
         torch.testing.assert_close(p0[k], p1[k], rtol=0, atol=0)
     fresh = tiny_policy(ClipEncoder(load_clip(str(train_root / "clip.pt")))).state_dict()
     assert any(not torch.equal(p0[k], fresh[k]) for k in p0 if k in fresh)
+
+
+def test_instruction_matching_loss_trains_the_match_head(setup):
+    """Each map with its own instruction against the same map with another path's."""
+    from test_vln_agent import tiny_policy as _tiny
+
+    from vln_policy.model import PolicyConfig, PolicyModel
+
+    world, atlas, clip = setup
+    base = _tiny(clip)
+    policy = PolicyModel(PolicyConfig(**{**base.config.__dict__, "match_head": True})).train()
+    models = NavigationModels(clip, policy, None)
+    cfg = AgentConfig(variant="single_view", waypoint_source="occupancy", max_decisions=2)
+    episodes = tiny_episodes(world, 2, seed=5)
+    episodes[1] = dataclasses.replace(episodes[1], instruction_text="turn left at the blue bed")
+    envs = [VLNEnv(world, e, GRAPH, atlas=atlas) for e in episodes]
+    plain = LookaheadAgent(models, cfg)
+    torch.manual_seed(0)
+    _, loss0, _ = plain.run(envs, train=True)
+    assert plain.match_losses == []
+    agent = LookaheadAgent(models, dataclasses.replace(cfg, match_weight=1.0))
+    torch.manual_seed(0)
+    _, loss1, _ = agent.run(envs, train=True)
+    assert agent.match_losses and all(m > 0 for m in agent.match_losses)
+    loss1.backward()
+    assert policy.match_head[0].weight.grad.abs().sum() > 0
+    # one path only: no negative, no matching term
+    same = [VLNEnv(world, episodes[0], GRAPH, atlas=atlas) for _ in range(2)]
+    agent.run(same, train=True)
+    assert agent.match_losses == []
+    with pytest.raises(ValueError, match="match_head"):
+        base.instruction_match(torch.zeros(1, 2, base.config.hidden_size))
+    with pytest.raises(ValueError, match="match_weight"):
+        AgentConfig(match_weight=-1.0)

@@ -130,6 +130,7 @@ class AgentConfig:
     teacher_stop_when_no_closer: bool = True  # teacher stops inside success_distance if no
     # candidate is nearer the goal than the agent (False: only within stop_distance)
     success_distance: float = 3.0  # the episode's success radius (m), for the teacher
+    match_weight: float = 0.0  # training: weight of the instruction-map matching loss (0: off)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -183,6 +184,9 @@ class AgentConfig:
         d = self.success_distance
         if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d < math.inf:
             raise ValueError(f"success_distance: expected a finite number > 0, got {d!r}")
+        w = self.match_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w < math.inf:
+            raise ValueError(f"match_weight: expected a finite number >= 0, got {w!r}")
         if self.hnr_samples is not None and (
             isinstance(self.hnr_samples, bool) or not isinstance(self.hnr_samples, int)
         ):
@@ -455,6 +459,7 @@ class LookaheadAgent:
         self.models = models
         self.config = config
         self.keep_cloud = keep_cloud
+        self.match_losses: list[float] = []
         if models.hnr is not None and config.hnr_samples is not None:
             import dataclasses
 
@@ -653,6 +658,7 @@ class LookaheadAgent:
         grad = torch.enable_grad() if train else torch.no_grad()
         loss_sum = torch.zeros((), device=device)
         n_terms = 0
+        self.match_losses: list[float] = []  # this run's matching losses (training, per decision)
         with grad:
             texts = [e.env.episode.instruction_text for e in episodes]
             tf = models.clip.text_token_features(texts)
@@ -673,6 +679,8 @@ class LookaheadAgent:
                 if train:
                     loss_sum = loss_sum + out["loss"]
                     n_terms += len(active)
+                    if "match_loss" in out:
+                        self.match_losses.append(out["match_loss"])
                 actions = out["actions"]
                 if train:
                     use_teacher = torch.rand(len(active), generator=generator) < teacher_probability
@@ -866,6 +874,11 @@ class LookaheadAgent:
             else:
                 hard = nearest_unvisited_target(gd, batch.kinds, batch.mask, stop=stop)
                 loss = hard_target_loss(out.logits, hard) * len(active)
+            if cfg.match_weight > 0:
+                match = self._match_loss(active, words_all, tmask, batch, out, idx)
+                if match is not None:
+                    loss = loss + cfg.match_weight * match * len(active)
+                    result["match_loss"] = float(match.detach())
             result["loss"] = loss
             result["teacher"] = teacher
         return result
@@ -899,6 +912,40 @@ class LookaheadAgent:
             cloud=ep.cloud,
             rgb_cloud=ep.rgb_cloud,
         )
+
+    def _match_loss(
+        self,
+        active: list[_Episode],
+        words_all: torch.Tensor,
+        tmask: torch.Tensor,
+        batch: Any,
+        out: Any,
+        idx: torch.Tensor,
+    ) -> torch.Tensor | None:
+        """Instruction-map matching (the auxiliary loss that makes the encoder read the
+        words): each map with its own instruction is a positive, the same map with the
+        instruction of another episode of the batch (another path: never a paraphrase of its
+        own) a negative; binary cross-entropy of `PolicyModel.instruction_match`. None when
+        the batch has no such pair."""
+        policy = self.models.policy
+        n = len(active)
+        paths = [(e.env.episode.scene_id, e.env.episode.trajectory_id) for e in active]
+        other: list[int | None] = []
+        for j in range(n):  # the next episode of the batch on another path
+            later = [(j + s) % n for s in range(1, n)]
+            other.append(next((k for k in later if paths[k] != paths[j]), None))
+        keep = [j for j in range(n) if other[j] is not None]
+        if not keep:
+            return None
+        rows = torch.tensor(keep, device=idx.device)
+        neg_idx = idx[torch.tensor([other[j] for j in keep], device=idx.device)]
+        sub = type(batch)(*(t[rows] for t in batch))
+        neg = policy(words_all[neg_idx], tmask[neg_idx], sub)
+        pos_logit = policy.instruction_match(out.states[rows])
+        neg_logit = policy.instruction_match(neg.states)
+        logits = torch.cat([pos_logit, neg_logit])
+        labels = torch.cat([torch.ones_like(pos_logit), torch.zeros_like(neg_logit)])
+        return F.binary_cross_entropy_with_logits(logits, labels)
 
     def _act(
         self, ep: _Episode, action: int, tmap: TopologicalMap, record: StepRecord, seconds: float

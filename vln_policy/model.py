@@ -113,6 +113,7 @@ class PolicyConfig:
     panorama_layers: int = 2  # transformer layers of the panorama encoder (paper: 2)
     distance_scale: float = 5.0  # metres; distances are divided by it in embeddings and GASA
     debug: bool = False  # value checks that cost a device sync (parents, empty texts on GPU)
+    match_head: bool = False  # an instruction-map matching head (the auxiliary loss of training)
 
     def __post_init__(self) -> None:
         for name, low in (
@@ -137,8 +138,9 @@ class PolicyConfig:
         s = self.distance_scale
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not (s > 0 and s < math.inf):
             raise ValueError(f"distance_scale: expected a finite number > 0 (m), got {s!r}")
-        if not isinstance(self.debug, bool):
-            raise ValueError(f"debug: expected a bool, got {self.debug!r}")
+        for name in ("debug", "match_head"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -629,6 +631,22 @@ class PolicyModel(nn.Module):
         self.score_head = nn.Sequential(
             nn.Linear(h, h), nn.GELU(), nn.LayerNorm(h), nn.Dropout(config.dropout), nn.Linear(h, 1)
         )
+        self.match_head = (
+            nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.LayerNorm(h), nn.Linear(h, 1))
+            if config.match_head
+            else None
+        )
+
+    def instruction_match(self, states: torch.Tensor) -> torch.Tensor:
+        """Logit ``[batch]`` that the instruction describes the map the states were computed
+        on, read from the STOP token's final state (it attends to every word and every node).
+
+        Raises:
+            ValueError: the model was built without ``PolicyConfig.match_head``.
+        """
+        if self.match_head is None:
+            raise ValueError("match_head: this PolicyModel was built with match_head=False")
+        return self.match_head(states[:, 0]).squeeze(-1)
 
     def encode_instruction(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """`InstructionEncoder`: ``[batch, n_tokens, text_dim]`` -> ``[batch, n_tokens, hidden]``.

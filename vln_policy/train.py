@@ -127,6 +127,7 @@ class PolicyTrainConfig:
     tensorboard: bool = True  # also write the log as TensorBoard events (out/tensorboard)
     atlas: str | None = None  # feature atlas folder of the training houses (None: render live)
     controller: str = "actions"  # "actions" (low-level controller) or "graph" (placed at nodes)
+    match_weight: float = 0.0  # instruction-map matching loss weight (0: off; > 0 adds the head)
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -168,6 +169,7 @@ class PolicyTrainConfig:
             waypoint_source="predictor" if self.waypoints else "occupancy",
             branch_max=self.branch_max,
             target=self.target,
+            match_weight=self.match_weight,
         )
 
     def policy_config(self, clip: Any) -> PolicyConfig:
@@ -178,6 +180,7 @@ class PolicyTrainConfig:
             ffn_size=self.ffn_size,
             text_dim=int(clip.text_width),
             view_dim=int(clip.embed_dim),
+            match_head=self.match_weight > 0,
         )
 
     def teacher_probability(self, iteration: int) -> float:
@@ -300,20 +303,26 @@ class _Rollouts(torch.nn.Module):
 _SCENE_NAME = re.compile(r"house_s(\d+)_r(\d+)$")
 
 
-def _atlas_house(scene: str, houses_dir: str | None) -> Any:
-    """The atlas house of an episode's scene: its spec file in ``houses_dir``, else the
-    generated house its name gives (``house_s<seed>_r<rooms>``)."""
+def _atlas_house(scene: str, houses_dir: str | None, atlas_dir: str) -> Any:
+    """The atlas house of an episode's scene: its spec file in ``houses_dir`` (built with
+    ``hnr-atlas --houses``) or the generated house its name gives (``house_s<seed>_r<rooms>``,
+    built with ``hnr-atlas --seeds``), whichever has an entry in ``atlas_dir`` (the spec file
+    when neither has: the error then names that entry)."""
     from hnr_taichi.atlas import AtlasHouse
 
+    options = []
     if houses_dir is not None and (Path(houses_dir) / f"{scene}.json").is_file():
-        return AtlasHouse(path=str(Path(houses_dir) / f"{scene}.json"))
+        options.append(AtlasHouse(path=str(Path(houses_dir) / f"{scene}.json")))
     m = _SCENE_NAME.match(scene)
-    if m is None:
+    if m is not None:
+        options.append(AtlasHouse(seed=int(m.group(1)), n_rooms=int(m.group(2))))
+    if not options:
         raise ValueError(
             f"atlas: no house spec {scene}.json in houses_dir={houses_dir!r} and {scene!r} is "
             "not a generated house name"
         )
-    return AtlasHouse(seed=int(m.group(1)), n_rooms=int(m.group(2)))
+    built = [h for h in options if (Path(atlas_dir) / h.key).is_dir()]
+    return (built or options)[0]
 
 
 def _save(path: Path, model: PolicyModel, optim: torch.optim.Optimizer, cfg, iteration: int):
@@ -360,7 +369,10 @@ def train_policy(
             from hnr_taichi.atlas import HouseAtlas
 
             entry = HouseAtlas.open_recorded(
-                cfg.atlas, _atlas_house(scene, cfg.houses_dir), cfg.clip, world=world(scene)
+                cfg.atlas,
+                _atlas_house(scene, cfg.houses_dir, cfg.atlas),
+                cfg.clip,
+                world=world(scene),
             )
             res = int(entry.manifest["provenance"]["settings"]["resolution"])
             if res != cfg.resolution:
@@ -461,6 +473,7 @@ def train_policy(
             "train_sr": sr,
             "train_spl": spl,
             "grad_norm": grad_norm,
+            "match_loss": float(np.mean(agent.match_losses)) if agent.match_losses else None,
             "lr": float(optim.param_groups[0]["lr"]),
             "episodes_per_s": eps_s * dist.world_size,
             "decisions_per_s": dec_s * dist.world_size,
