@@ -116,6 +116,41 @@ def new_figure(width: float, height: float, dpi: float = 110) -> Any:
     return fig
 
 
+_TEXT_BOX = {"fc": "white", "ec": "none", "alpha": 0.85, "pad": 0.6}
+
+
+def legend_marker(label: str, marker: str, colour: Any, ms: float = 8, **kw: Any) -> Any:
+    """A legend entry that is a marker only (``Line2D`` without a line)."""
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], ls="none", marker=marker, ms=ms, color=colour, label=label, **kw)
+
+
+def legend_line(label: str, colour: Any, **kw: Any) -> Any:
+    """A legend entry that is a line (``Line2D`` without markers)."""
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], color=colour, label=label, **kw)
+
+
+def interval_row(
+    ax: Any, mean: float, lo: float, hi: float, y: float, colour: Any, text: str, marker: str = "o"
+) -> None:
+    """One estimate with its interval as a horizontal error bar at height ``y``, its numbers
+    written above the bar's right end."""
+    ax.errorbar(
+        mean,
+        y,
+        xerr=[[mean - lo], [hi - mean]],
+        fmt=marker,
+        color=colour,
+        capsize=4,
+        ms=6 if marker == "o" else 5,
+        lw=1.6,
+    )
+    ax.text(hi, y + 0.18, text, fontsize=7.5, va="bottom", ha="right", color=colour, bbox=_TEXT_BOX)
+
+
 def save_figure(fig: Any, path: str | Path, dpi: float | None = None) -> Path:
     """Write ``fig`` as a PNG (atomically: a killed write leaves the previous file)."""
     from hnr_taichi.files import atomic_write_bytes
@@ -354,8 +389,6 @@ def world_map_figure(
 ) -> Any:
     """The top-down map of ``world`` with labels placed without overlap and a legend; with
     ``path`` (``[n, 2 | 3]``) the path from its start (green) to its end (blue)."""
-    from matplotlib.lines import Line2D
-
     if not pixels_per_metre > 0:
         raise ValueError(f"pixels_per_metre: expected > 0, got {pixels_per_metre!r}")
     dpi = 110.0
@@ -368,24 +401,8 @@ def world_map_figure(
         ax = fig.add_axes((left / fig_w, bottom / fig_h, w / fig_w, h / fig_h))
         labels = draw_world_map(ax, world)
         handles = [
-            Line2D(
-                [],
-                [],
-                ls="none",
-                marker="s",
-                ms=8,
-                color=MAP_COLOURS["wall"],
-                label="walls, furniture",
-            ),
-            Line2D(
-                [],
-                [],
-                ls="none",
-                marker="s",
-                ms=8,
-                color=MAP_COLOURS["off_floor"],
-                label="too close to a wall",
-            ),
+            legend_marker("walls, furniture", "s", MAP_COLOURS["wall"]),
+            legend_marker("too close to a wall", "s", MAP_COLOURS["off_floor"]),
         ]
         avoid = None
         if path is not None and len(path):
@@ -394,27 +411,9 @@ def world_map_figure(
             ax.plot(*xy[0], "o", ms=9, color=MAP_COLOURS["start"], mec="black", zorder=6)
             ax.plot(*xy[-1], "o", ms=9, color=MAP_COLOURS["stop"], mec="black", zorder=6)
             handles += [
-                Line2D([], [], color=MAP_COLOURS["agent"], lw=2.0, label="path"),
-                Line2D(
-                    [],
-                    [],
-                    ls="none",
-                    marker="o",
-                    ms=8,
-                    color=MAP_COLOURS["start"],
-                    mec="black",
-                    label="path start",
-                ),
-                Line2D(
-                    [],
-                    [],
-                    ls="none",
-                    marker="o",
-                    ms=8,
-                    color=MAP_COLOURS["stop"],
-                    mec="black",
-                    label="path end",
-                ),
+                legend_line("path", MAP_COLOURS["agent"], lw=2.0),
+                legend_marker("path start", "o", MAP_COLOURS["start"], mec="black"),
+                legend_marker("path end", "o", MAP_COLOURS["stop"], mec="black"),
             ]
             avoid = xy
         place_labels(ax, labels, avoid)

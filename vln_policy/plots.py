@@ -30,6 +30,9 @@ from hnr_taichi.plots import (
     MAP_COLOURS,
     LabelRequest,
     draw_world_map,
+    interval_row,
+    legend_line,
+    legend_marker,
     map_axes_size,
     new_figure,
     place_labels,
@@ -161,17 +164,7 @@ def _draw_navigation(
                 *t, ls="none", marker="o", ms=17, mfc="none", mec=c["agent"], mew=2.0, zorder=11
             )
             handles.append(
-                Line2D(
-                    [],
-                    [],
-                    ls="none",
-                    marker="o",
-                    ms=11,
-                    mfc="none",
-                    mec=c["agent"],
-                    mew=2.0,
-                    label="chosen node",
-                )
+                legend_marker("chosen node", "o", c["agent"], 11, mfc="none", mec=c["agent"], mew=2)
             )
     ax.plot(*start, ls="none", marker="o", ms=10, color=c["start"], mec="black", zorder=12)
     ax.plot(*goal, ls="none", marker="*", ms=16, color=c["goal"], mec="black", mew=0.6, zorder=12)
@@ -180,44 +173,14 @@ def _draw_navigation(
         ax.plot(*traj[-1], ls="none", marker="X", ms=10, color=c["stop"], mec="white", zorder=12)
         avoid.append(traj[-1:])
     handles = [
-        Line2D([], [], ls="none", marker="o", ms=8, color=c["start"], mec="black", label="start"),
-        Line2D([], [], ls="none", marker="*", ms=12, color=c["goal"], mec="black", label="goal"),
-        Line2D(
-            [],
-            [],
-            ls="--",
-            color=c["goal"],
-            lw=1.4,
-            label=f"success radius ({success_distance:g} m)",
-        ),
+        legend_marker("start", "o", c["start"], mec="black"),
+        legend_marker("goal", "*", c["goal"], 12, mec="black"),
+        legend_line(f"success radius ({success_distance:g} m)", c["goal"], ls="--", lw=1.4),
         *handles,
     ]
     if trace is None and len(traj):
-        handles.append(
-            Line2D(
-                [],
-                [],
-                ls="none",
-                marker="X",
-                ms=8,
-                color=c["stop"],
-                mec="white",
-                label="where it stopped",
-            )
-        )
-    handles += [
-        Line2D(
-            [],
-            [],
-            ls="none",
-            marker="s",
-            ms=5,
-            color=c["decision"],
-            label="decision points (numbered)",
-        ),
-        hc,
-        hl,
-    ]
+        handles.append(legend_marker("where it stopped", "X", c["stop"], mec="white"))
+    handles += [legend_marker("decision points (numbered)", "s", c["decision"], 5), hc, hl]
     return handles, labels, avoid
 
 
@@ -494,41 +457,26 @@ def decision_figure(
                 color=colour,
             )
             y -= 0.3
-            if cv.real is not None:
-                a = fig.add_axes(
-                    (
-                        (x0) / fig_w,
-                        (y - view_in) / fig_h,
-                        N_VIEWS * view_in / fig_w,
-                        view_in / fig_h,
-                    )
-                )
-                _image_row(a, cv.real, "real", colour)
-            y -= view_in
-            if cv.predicted is not None:
-                a = fig.add_axes(
-                    (
-                        (x0) / fig_w,
-                        (y - view_in) / fig_h,
-                        N_VIEWS * view_in / fig_w,
-                        view_in / fig_h,
-                    )
-                )
-                _image_row(a, cv.predicted, cv.predicted_name or "predicted", colour)
-                if cv.cosine is not None:
-                    pw = _strip(cv.predicted).shape[1] / N_VIEWS
-                    ph = np.asarray(cv.predicted).shape[1]
-                    for k, v in enumerate(np.asarray(cv.cosine, float)):
-                        a.text(
-                            (k + 0.5) * pw,
-                            ph * 0.97,
-                            f"cos {v:.2f}",
-                            ha="center",
-                            va="bottom",
-                            fontsize=6.5,
-                            color="white",
-                            bbox={"fc": "black", "alpha": 0.5, "pad": 0.8, "ec": "none"},
-                        )
+            rows = ((cv.real, "real"), (cv.predicted, cv.predicted_name or "predicted"))
+            for r, (images, name) in enumerate(rows):
+                if images is not None:
+                    box = (x0 / fig_w, (y - view_in) / fig_h)
+                    a = fig.add_axes((*box, N_VIEWS * view_in / fig_w, view_in / fig_h))
+                    _image_row(a, images, name, colour)
+                    if r == 1 and cv.cosine is not None:
+                        pw = _strip(images).shape[1] / N_VIEWS
+                        ph = np.asarray(images).shape[1]
+                        for k, v in enumerate(np.asarray(cv.cosine, float)):
+                            a.text(
+                                (k + 0.5) * pw,
+                                ph * 0.97,
+                                f"cos {v:.2f}",
+                                ha="center",
+                                va="bottom",
+                                fontsize=6.5,
+                                color="white",
+                                bbox={"fc": "black", "alpha": 0.5, "pad": 0.8, "ec": "none"},
+                            )
                 y -= view_in
             y -= 0.12
         if not candidates:
@@ -546,7 +494,6 @@ def decision_figure(
 # ----------------------------------------------------------------------------- vln-eval
 
 _METRICS = (("sr", "SR"), ("spl", "SPL"), ("ndtw", "nDTW"))
-_TEXT_BOX = {"fc": "white", "ec": "none", "alpha": 0.85, "pad": 0.6}
 
 
 def navigation_results_figure(
@@ -581,26 +528,7 @@ def navigation_results_figure(
                 m = 100.0 * mean
                 if ci is not None:
                     lo, hi = 100.0 * ci[0], 100.0 * ci[1]
-                    ax.errorbar(
-                        m,
-                        y[i],
-                        xerr=[[m - lo], [hi - m]],
-                        fmt="o",
-                        color=colour,
-                        capsize=4,
-                        ms=6,
-                        lw=1.6,
-                    )
-                    ax.text(
-                        hi,
-                        y[i] + 0.18,
-                        f" {m:.1f} [{lo:.1f}, {hi:.1f}]",
-                        fontsize=7.5,
-                        va="bottom",
-                        ha="right",
-                        color=colour,
-                        bbox=_TEXT_BOX,
-                    )
+                    interval_row(ax, m, lo, hi, y[i], colour, f" {m:.1f} [{lo:.1f}, {hi:.1f}]")
                 else:
                     ax.plot(m, y[i], "o", color=colour)
             ax.set_yticks(y)
@@ -620,26 +548,8 @@ def navigation_results_figure(
                     m = 100.0 * d["mean"][key]
                     lo, hi = (100.0 * v for v in d["ci"][key])
                     colour = colour_of.get(d["name"], COLOURS[(i + 1) % len(COLOURS)])
-                    ax.errorbar(
-                        m,
-                        yp[i],
-                        xerr=[[m - lo], [hi - m]],
-                        fmt="D",
-                        color=colour,
-                        capsize=4,
-                        ms=5,
-                        lw=1.6,
-                    )
-                    ax.text(
-                        hi,
-                        yp[i] + 0.18,
-                        f" {m:+.1f} [{lo:+.1f}, {hi:+.1f}]",
-                        fontsize=7.5,
-                        va="bottom",
-                        ha="right",
-                        color=colour,
-                        bbox=_TEXT_BOX,
-                    )
+                    text = f" {m:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+                    interval_row(ax, m, lo, hi, yp[i], colour, text, marker="D")
                 ax.set_yticks(yp)
                 ax.set_yticklabels(pnames if col == 0 else [""] * len(pnames), fontsize=7.5)
                 ax.set_ylim(-0.7, len(paired) - 0.3)
