@@ -102,13 +102,21 @@ def test_graph_move_follows_the_geodesic(setup):
     np.testing.assert_allclose(traj[-1], env.position)
     length = float(np.linalg.norm(np.diff(traj[:, :2], axis=0), axis=1).sum())
     geodesic = world.geodesic_distance(episode.start_position_array, goal)
-    assert geodesic - 1e-6 <= length <= geodesic + 0.05
+    straight = float(np.linalg.norm(goal[:2] - episode.start_position_array[:2]))
+    assert straight - 1e-9 <= length <= geodesic + 0.05
     assert taken == [Action.FORWARD] * math.ceil(length / GRAPH.forward_step)
     assert len(env.actions) == len(taken) and env.collisions == 0
     last = traj[-1, :2] - traj[-2, :2]
     assert env.heading == pytest.approx(math.atan2(last[1], last[0]))
     env.step(Action.STOP)
     assert env.metrics().sr == 1.0
+    # a target in sight is reached along the straight segment
+    fresh = VLNEnv(world, episode, GRAPH)
+    fresh.reset()
+    start = fresh.position
+    sight = next(q for q in traj[::-1] if world.occupancy.segment_navigable(start, q))
+    fresh.move_to(sight)
+    assert len(fresh.trajectory) == 2
 
 
 def test_graph_move_charges_the_step_limit(setup):

@@ -11,8 +11,9 @@ returns the actions it took; :func:`actions_to_target` is the same controller on
 (the episode generator uses it for dense ground truth).
 
 Graph-level moves (``EnvConfig(controller="graph")``, policy training): ``move_to`` puts the
-agent at the target along the world's shortest path in one go (the trajectory gets the path's
-vertices, the heading is the direction of the path's last segment) and charges
+agent at the target along the world's shortest path in one go (the straight segment when it
+stays navigable; the trajectory gets the path's vertices, the heading is the direction of the
+path's last segment) and charges
 ``ceil(length / forward_step)`` FORWARD actions to the step limit; no collision can happen.
 Evaluation always runs the low-level controller.
 
@@ -419,8 +420,11 @@ class VLNEnv:
         p = agent.position
         if float(np.linalg.norm(target[:2] - p[:2])) <= tolerance:
             return []
-        path = np.asarray(self.world.shortest_path(p, target), float).reshape(-1, 3)
-        pts = np.concatenate([p[None], path[1:], target[None]])
+        if self.world.occupancy.segment_navigable(p, target):  # in sight: the straight line
+            pts = np.stack([p, target])
+        else:
+            path = np.asarray(self.world.shortest_path(p, target), float).reshape(-1, 3)
+            pts = np.concatenate([p[None], path[1:], target[None]])
         seg = np.diff(pts[:, :2], axis=0)
         length = np.linalg.norm(seg, axis=1)
         moving = np.nonzero(length > 1e-6)[0]
