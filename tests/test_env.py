@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hnr_taichi.world import Action, World
-from vln_policy.env import EnvConfig, VectorEnv, VLNEnv, actions_to_target
+from vln_policy.env import EnvConfig, VLNEnv, actions_to_target
 from vln_policy.episodes.generator import GeneratorConfig, generate_split, house_name
 from vln_policy.episodes.r2r import Episode, Goal
 
@@ -159,17 +159,3 @@ def test_following_ground_truth_gives_perfect_metrics(world, split):
         assert m.spl > 0.9
         assert m.ndtw > 0.99
         np.testing.assert_allclose(env.trajectory_array()[-1], gt.locations_array[-1], atol=1e-9)
-
-
-def test_vector_env_steps_each_and_holds_finished(world, split):
-    pairs = [(world, ep) for ep in split.episodes[:2]]
-    venv = VectorEnv(pairs, EnvConfig(render=False))
-    obs = venv.reset()
-    assert len(obs) == 2
-    _, dones, _ = venv.step([Action.STOP, Action.TURN_LEFT])
-    assert dones == [True, False]
-    _, dones, infos = venv.step([Action.FORWARD, Action.STOP])
-    assert dones == [True, True] and infos[0]["finished"]
-    assert venv.done
-    with pytest.raises(ValueError, match="actions"):
-        venv.step([Action.STOP])

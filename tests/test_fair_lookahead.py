@@ -12,10 +12,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 from test_representations import DEG, FakeRenderer, _query
 
-from vln_policy.agent import AgentConfig, teacher_targets
+from vln_policy.agent import AgentConfig
 from vln_policy.graph import NodeKind
 from vln_policy.model import path_branch_scores, stop_then_branch_log_probs
 from vln_policy.representations import GroundTruthLookaheadRepresentation
+from vln_policy.teacher import teacher_targets
 from vln_policy.waypoints import WaypointCandidates
 
 C, L, V = int(NodeKind.CANDIDATE), int(NodeKind.LOOKAHEAD), int(NodeKind.VISITED)

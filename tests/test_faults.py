@@ -34,7 +34,8 @@ from hnr_taichi import files
 from hnr_taichi.checkpoint import load_checkpoint, save_checkpoint
 from hnr_taichi.feature_cloud import FeatureCloud, lift_features
 from hnr_taichi.model import HNR, HNRConfig, random_feature_cloud
-from vln_policy.train import load_policy_checkpoint, train_policy
+from vln_policy.checkpoints import load_policy_checkpoint
+from vln_policy.train import train_policy
 
 REPO = Path(__file__).resolve().parents[1]
 SIGNALS = {"SIGKILL": signal.SIGKILL, "SIGTERM": signal.SIGTERM, "SIGINT": signal.SIGINT}

@@ -637,8 +637,8 @@ def model_checkpoints(draw, model_name):
 @FUZZ
 @given(which=st.sampled_from(["policy", "waypoints"]), data=st.data())
 def test_fuzz_model_checkpoint_contents(which, data):
+    from vln_policy.checkpoints import load_policy_checkpoint
     from vln_policy.model import POLICY_MODEL_NAME
-    from vln_policy.train import load_policy_checkpoint
     from vln_policy.waypoints import WAYPOINT_MODEL_NAME, load_waypoint_predictor
 
     name, load = {

@@ -16,13 +16,15 @@ from vln_policy.model import (
     PolicyModel,
     collate_graphs,
     graph_sample_from_map,
-    hard_target_loss,
     load_policy,
-    nearest_candidate_target,
-    nearest_unvisited_target,
     path_branch_scores,
     relative_position_features,
     save_policy,
+)
+from vln_policy.teacher import (
+    hard_target_loss,
+    nearest_candidate_target,
+    nearest_unvisited_target,
     soft_target_loss,
 )
 

@@ -17,18 +17,13 @@ import torch
 from hnr_taichi.clip import ClipEncoder, random_clip, synthetic_clip_config
 from hnr_taichi.world import World, load_house_spec
 from vln_policy import metrics as vm
-from vln_policy.agent import (
-    AgentConfig,
-    LookaheadAgent,
-    NavigationModels,
-    free_distances,
-    teacher_targets,
-)
+from vln_policy.agent import AgentConfig, LookaheadAgent, NavigationModels
 from vln_policy.env import EnvConfig, VLNEnv
 from vln_policy.episodes.r2r import Episode, Goal
 from vln_policy.graph import NodeKind
 from vln_policy.model import PolicyConfig, PolicyModel
-from vln_policy.waypoints import WaypointPredictor, WaypointPredictorConfig
+from vln_policy.teacher import teacher_targets
+from vln_policy.waypoints import WaypointPredictor, WaypointPredictorConfig, free_distances
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 HOUSE = "house_s0_r3"

@@ -296,7 +296,8 @@ def _ddp_train(rank, world_size, port, cfg_dict, out):
     import torch.distributed as dist
 
     import hnr_taichi
-    from vln_policy.train import PolicyTrainConfig, load_policy_checkpoint, train_policy
+    from vln_policy.checkpoints import load_policy_checkpoint
+    from vln_policy.train import PolicyTrainConfig, train_policy
 
     torch.set_num_threads(1)
     hnr_taichi.init("cpu")
@@ -313,7 +314,8 @@ def _ddp_train(rank, world_size, port, cfg_dict, out):
 
 
 def test_atlas_training_resumes_exactly(train_root, tmp_path):
-    from vln_policy.train import load_policy_checkpoint, train_policy
+    from vln_policy.checkpoints import load_policy_checkpoint
+    from vln_policy.train import train_policy
 
     atlas_dir = train_root / "atlas"
     train_policy(_train_cfg(train_root, atlas_dir, tmp_path / "once", iterations=3))

@@ -11,11 +11,11 @@ from test_vln_agent import HOUSE, copy_house, tiny_clip_config, tiny_episodes, t
 
 from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.clip import random_clip, save_clip
+from vln_policy.checkpoints import load_policy_checkpoint
 from vln_policy.episodes.r2r import write_episodes
 from vln_policy.train import (
     PolicyTrainConfig,
     WaypointTrainConfig,
-    load_policy_checkpoint,
     train_policy,
     train_waypoints,
 )

@@ -56,10 +56,6 @@ from vln_policy.model import (
     PolicyModel,
     collate_graphs,
     graph_sample_from_map,
-    hard_target_loss,
-    nearest_candidate_target,
-    nearest_unvisited_target,
-    soft_target_loss,
     stop_then_branch_log_probs,
 )
 from vln_policy.representations import (
@@ -71,12 +67,17 @@ from vln_policy.representations import (
     RenderedPanoramas,
     SingleViewRepresentation,
 )
+from vln_policy.teacher import (
+    hard_target_loss,
+    nearest_candidate_target,
+    nearest_unvisited_target,
+    soft_target_loss,
+    teacher_targets,
+)
 from vln_policy.waypoints import (
-    N_ANGLES,
     WaypointCandidates,
     WaypointPredictor,
-    nms_waypoints,
-    waypoint_targets,
+    occupancy_waypoints,
 )
 
 __all__ = [
@@ -87,11 +88,8 @@ __all__ = [
     "EpisodeResult",
     "DecisionTrace",
     "LookaheadAgent",
-    "free_distances",
     "lift_atlas_views",
     "lift_observation",
-    "occupancy_waypoints",
-    "teacher_targets",
 ]
 
 logger = logging.getLogger(__name__)
@@ -277,61 +275,6 @@ class DecisionTrace:
         return p
 
 
-# ----------------------------------------------------------------------------- waypoints
-
-
-def free_distances(
-    world: World,
-    positions: np.ndarray,
-    headings: np.ndarray,
-    n_angles: int = N_ANGLES,
-    max_range: float = 3.25,
-    step: float = 0.05,
-) -> np.ndarray:
-    """How far the agent can go along each angle bin before leaving the navigable floor.
-
-    Args:
-        world: the world (its occupancy grid decides).
-        positions: ``[n, 3]`` floor points.
-        headings: ``[n]`` radians; bin ``a`` is the direction ``heading + a * 2 pi / n_angles``.
-        max_range: metres probed (3 m plus the targets' clearance).
-        step: probe spacing in metres.
-
-    Returns:
-        ``[n, n_angles]`` float32 metres (``max_range`` where nothing blocks).
-    """
-    p = np.asarray(positions, np.float64).reshape(-1, 3)
-    h = np.asarray(headings, np.float64).reshape(-1)
-    if len(h) != len(p):
-        raise ValueError(f"headings: expected {len(p)} values (one per position), got {len(h)}")
-    radii = np.arange(step, max_range + 1e-9, step)
-    ang = h[:, None] + np.arange(n_angles) * (2.0 * math.pi / n_angles)  # [n, A]
-    xy = (
-        p[:, None, None, :2]
-        + radii[None, None, :, None] * np.stack([np.cos(ang), np.sin(ang)], -1)[:, :, None, :]
-    )  # [n, A, R, 2]
-    ok = world.is_navigable(xy.reshape(-1, 2)).reshape(len(p), n_angles, len(radii))
-    blocked = ~ok
-    first = np.where(blocked.any(-1), blocked.argmax(-1), len(radii))  # index of first blocked
-    free = np.where(first > 0, radii[np.maximum(first - 1, 0)], 0.0)
-    free = np.where(first == len(radii), max_range, free)
-    return free.astype(np.float32)
-
-
-def occupancy_waypoints(
-    world: World,
-    positions: np.ndarray,
-    headings: np.ndarray,
-    max_candidates: int = 5,
-    threshold: float = 0.3,
-) -> WaypointCandidates:
-    """Waypoints from the occupancy grid (the predictor's training targets, then NMS): the
-    oracle used when no trained waypoint predictor is available, and by the tests."""
-    free = torch.from_numpy(free_distances(world, positions, headings))
-    heat = waypoint_targets(free).heatmap
-    return nms_waypoints(heat, max_candidates=max_candidates, threshold=threshold)
-
-
 def lift_atlas_views(
     cloud: FeatureCloud, rgb_cloud: RGBPointCloud | None, views: Any, step: int
 ) -> None:
@@ -376,43 +319,6 @@ def lift_observation(
         rgb_cloud.append(RGBPointCloud.from_views(rgb, depth, poses, stride=stride))
 
 
-# ----------------------------------------------------------------------------- teacher
-
-
-def teacher_targets(
-    goal_distances: torch.Tensor,
-    kinds: torch.Tensor,
-    mask: torch.Tensor,
-    agent_goal_distance: torch.Tensor,
-    stop_distance: float = 1.5,
-    success_distance: float | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The teacher's action and stop flag for a batch of maps.
-
-    Args:
-        goal_distances: ``[batch, n_nodes]`` geodesic node-to-goal distances (m, inf allowed).
-        kinds: ``[batch, n_nodes]`` `NodeKind` values.
-        mask: ``[batch, n_nodes]`` real nodes.
-        agent_goal_distance: ``[batch]`` the agent's own geodesic distance to the goal.
-        stop_distance: STOP when the agent is within this distance (m).
-        success_distance: when given, also STOP within this distance (m) when no candidate is
-            nearer the goal than the agent (moving could only leave the success radius).
-
-    Returns:
-        ``(action [batch] int64, stop [batch] bool)``: the score column of the candidate
-        nearest the goal (``node + 1``), 0 = STOP (within ``stop_distance``, or no candidate).
-    """
-    stop = agent_goal_distance <= stop_distance
-    if success_distance is not None:
-        is_cand = (kinds.long() == int(NodeKind.CANDIDATE)) & mask.bool()
-        nearest = torch.where(is_cand, goal_distances, torch.full_like(goal_distances, math.inf))
-        nearest = nearest.min(dim=1).values if nearest.shape[1] else agent_goal_distance + 1
-        no_closer = ~(nearest < agent_goal_distance)
-        stop = stop | ((agent_goal_distance <= success_distance) & no_closer)
-    target = nearest_candidate_target(goal_distances, kinds, mask, stop=stop)
-    return target.argmax(dim=1), stop
-
-
 # ----------------------------------------------------------------------------- agent
 
 
@@ -427,8 +333,21 @@ class _Episode:
     rgb_cloud: RGBPointCloud | None = None  # observed RGB points (HNR's RGB-D branch)
     steps: list[StepRecord] = field(default_factory=list)
     done: bool = False
-    target_node: int | None = None
     result: EpisodeResult | None = None
+
+
+@dataclass
+class _Decision:
+    """What `LookaheadAgent._decide` returns for its active episodes (rows)."""
+
+    scores: torch.Tensor  # [n, 1 + n_nodes] detached action scores (STOP column 0)
+    actions: torch.Tensor  # [n] the policy's greedy actions (column of scores)
+    maps: list[TopologicalMap]  # each episode's map after this decision's update
+    records: list[StepRecord]  # each episode's record of this decision
+    traces: list[DecisionTrace] = field(default_factory=list)  # when traced
+    loss: torch.Tensor | None = None  # training: the loss summed over the episodes
+    teacher: torch.Tensor | None = None  # training: [n] the teacher's actions
+    match_loss: float | None = None  # training: the matching loss, when it applies
 
 
 class LookaheadAgent:
@@ -677,26 +596,26 @@ class LookaheadAgent:
                     active, words_all, tmask, train, decision, trace=on_decision is not None
                 )
                 if train:
-                    loss_sum = loss_sum + out["loss"]
+                    loss_sum = loss_sum + out.loss
                     n_terms += len(active)
-                    if "match_loss" in out:
-                        self.match_losses.append(out["match_loss"])
-                actions = out["actions"]
+                    if out.match_loss is not None:
+                        self.match_losses.append(out.match_loss)
+                actions = out.actions
                 if train:
                     use_teacher = torch.rand(len(active), generator=generator) < teacher_probability
-                    probs = torch.softmax(out["scores"].detach().float(), dim=1)
+                    probs = torch.softmax(out.scores.float(), dim=1)
                     sampled = torch.multinomial(probs, 1, generator=generator).squeeze(1)
-                    actions = torch.where(use_teacher, out["teacher"], sampled.to(actions.device))
+                    actions = torch.where(use_teacher, out.teacher, sampled.to(actions.device))
                 seconds = (time.perf_counter() - t0) / len(active)
                 if on_decision is not None:
                     t_cb = time.perf_counter()
-                    for j, tr in enumerate(out["traces"]):
+                    for j, tr in enumerate(out.traces):
                         tr.action = int(actions[j])
                         on_decision(tr)
                     for ep in active:  # the callback's time is not the episode's
                         ep.start_time += time.perf_counter() - t_cb
                 for j, ep in enumerate(active):
-                    self._act(ep, int(actions[j]), out["node_ids"][j], out["records"][j], seconds)
+                    self._act(ep, int(actions[j]), out.maps[j], out.records[j], seconds)
                     if ep.done:
                         self._finish(ep)
                 if progress is not None:
@@ -720,10 +639,10 @@ class LookaheadAgent:
         train: bool,
         decision: int,
         trace: bool = False,
-    ) -> dict[str, Any]:
-        cfg = self.config
-        models = self.models
-        policy = models.policy
+    ) -> _Decision:
+        """One decision of every active episode: perceive, build the candidates and the map,
+        score (and, training, the teacher's action and the loss)."""
+        policy = self.models.policy
         device = next(policy.parameters()).device
         obs = [e.env.observe() for e in active]
         emb, grid, depth = self._perceive(obs, device)
@@ -731,101 +650,137 @@ class LookaheadAgent:
         # on an atlas the views look from the snapped heading: candidate angles are relative
         # to it (the position error, about 0.2 m, is left: nodes stay where the agent is)
         headings = np.array([o.heading if o.snap is None else float(o.snap.heading) for o in obs])
-        # waypoints, batched over episodes (the occupancy oracle runs per world)
-        if cfg.waypoint_source == "predictor":
-            wp = models.waypoints.predict(
-                depth, max_candidates=cfg.max_candidates, threshold=cfg.waypoint_threshold
-            )
-            wps = [WaypointCandidates(*(t[j : j + 1] for t in wp)) for j in range(len(active))]
-        else:
-            wps = [
-                occupancy_waypoints(
-                    e.env.world,
-                    positions[j : j + 1],
-                    headings[j : j + 1],
-                    cfg.max_candidates,
-                    cfg.waypoint_threshold,
-                )
-                for j, e in enumerate(active)
-            ]
+        wps = self._candidate_waypoints(active, depth, positions, headings)
         # the visited nodes' features: the 12 observed views
-        angles = (torch.arange(N_VIEWS, device=device).float() * VIEW_STEP)[None].expand(
-            len(active), -1
-        )
-        vmask = torch.ones(len(active), N_VIEWS, dtype=torch.bool, device=device)
+        n = len(active)
+        angles = (torch.arange(N_VIEWS, device=device).float() * VIEW_STEP)[None].expand(n, -1)
+        vmask = torch.ones(n, N_VIEWS, dtype=torch.bool, device=device)
         visited_feat = policy.encode_views(emb, vmask, angles)
-        samples, node_ids, records, goal_d, kinds_l, agent_d = [], [], [], [], [], []
-        pending: list[tuple[Any, ...]] = []  # what the decision traces need (trace=True)
+        samples, records, pending = [], [], []
         for j, ep in enumerate(active):
-            if ep.cloud is not None and obs[j].views is not None:
-                lift_atlas_views(ep.cloud, ep.rgb_cloud, obs[j].views, decision)
-            elif ep.cloud is not None:
-                lift_observation(
-                    ep.cloud,
-                    ep.rgb_cloud,
-                    grid[j],
-                    obs[j].rgb,
-                    obs[j].depth,
-                    positions[j],
-                    float(headings[j]),
-                    decision,
-                    cfg.rgb_points_per_side,
-                )
-            keep = wps[j].mask[0]
-            a = wps[j].angles[0][keep].float()
-            r = wps[j].distances[0][keep].float()
-            cand_xy = positions[j][None, :2] + r.numpy()[:, None] * np.stack(
-                [np.cos(headings[j] + a.numpy()), np.sin(headings[j] + a.numpy())], -1
+            self._lift(ep, obs[j], None if grid is None else grid[j], headings[j], decision)
+            nodes, cand_ids = self._update_map(
+                ep, wps[j], positions[j], float(headings[j]), emb[j], visited_feat[j]
             )
-            ok = torch.from_numpy(ep.env.world.is_navigable(cand_xy.reshape(-1, 2)))
-            if not bool(ok.all()):
-                logger.debug("dropped %d off-floor candidates", int((~ok).sum()))
-            a, r = a[ok], r[ok]
-            query = CandidateQuery(
-                torch.as_tensor(positions[j], dtype=torch.float32),
-                float(headings[j]),
-                emb[j],
-                a,
-                r,
-            )
-            nodes: CandidateNodes = self._representation(ep)(query, policy.encode_views)
-            tmap = ep.tmap
-            tmap.clear_lookahead()
-            tmap.arrive(positions[j], feature=visited_feat[j], target=None)
-            cur = tmap.current
-            cand_ids = tmap.add_candidates(
-                nodes.positions.detach().cpu().numpy().astype(np.float64),
-                list(nodes.features),
-                parent=cur,
-            )
-            look_pos = nodes.lookahead_positions.detach().cpu().numpy().astype(np.float64)
-            for m, cid in enumerate(cand_ids):
-                sel = (nodes.lookahead_parent == m).nonzero().flatten().tolist()
-                if sel and tmap.kind(cid) == NodeKind.CANDIDATE:
-                    tmap.add_lookahead(
-                        cid, look_pos[sel], [nodes.lookahead_features[i] for i in sel]
-                    )
             records.append(
                 StepRecord(
                     positions[j].copy(),
                     nodes.positions.detach().cpu().numpy().astype(np.float64),
-                    look_pos,
+                    nodes.lookahead_positions.detach().cpu().numpy().astype(np.float64),
                     "",
                     None,
                     0.0,
                 )
             )
-            samples.append(graph_sample_from_map(tmap, positions[j], float(headings[j])))
-            node_ids.append(tmap)
+            samples.append(graph_sample_from_map(ep.tmap, positions[j], float(headings[j])))
             if trace:
                 pending.append((obs[j], float(headings[j]), nodes, list(cand_ids)))
-            if train:
-                goal_d.append(torch.as_tensor(self._goal_distance(ep, tmap.positions)))
-                agent_d.append(float(self._goal_distance(ep, positions[j][None])[0]))
-            kinds_l.append(tmap.kinds)
         batch = collate_graphs([s._replace(features=s.features.to(device)) for s in samples])
         idx = torch.tensor([e.index for e in active], device=device)
         out = policy(words_all[idx], tmask[idx], batch)
+        scores, act_scores = self._action_scores(out, batch, decision)
+        result = _Decision(act_scores, act_scores.argmax(dim=1), [e.tmap for e in active], records)
+        if trace:
+            result.traces = [
+                self._trace(ep, decision, *pending[j], act_scores[j]) for j, ep in enumerate(active)
+            ]
+        if train:
+            self._imitation(result, active, positions, batch, out, scores, words_all, tmask, idx)
+        return result
+
+    def _candidate_waypoints(
+        self,
+        active: list[_Episode],
+        depth: torch.Tensor | None,
+        positions: np.ndarray,
+        headings: np.ndarray,
+    ) -> list[WaypointCandidates]:
+        """Each episode's waypoints: the predictor batched over episodes, or the occupancy
+        oracle per world."""
+        cfg = self.config
+        if cfg.waypoint_source == "predictor":
+            wp = self.models.waypoints.predict(
+                depth, max_candidates=cfg.max_candidates, threshold=cfg.waypoint_threshold
+            )
+            return [WaypointCandidates(*(t[j : j + 1] for t in wp)) for j in range(len(active))]
+        return [
+            occupancy_waypoints(
+                e.env.world,
+                positions[j : j + 1],
+                headings[j : j + 1],
+                cfg.max_candidates,
+                cfg.waypoint_threshold,
+            )
+            for j, e in enumerate(active)
+        ]
+
+    def _lift(
+        self, ep: _Episode, obs: Any, grid: torch.Tensor | None, heading: float, decision: int
+    ) -> None:
+        """Add the observation to the episode's clouds (the HNR variant, or keep_cloud)."""
+        if ep.cloud is None:
+            return
+        if obs.views is not None:
+            lift_atlas_views(ep.cloud, ep.rgb_cloud, obs.views, decision)
+            return
+        lift_observation(
+            ep.cloud,
+            ep.rgb_cloud,
+            grid,
+            obs.rgb,
+            obs.depth,
+            obs.position,
+            float(heading),
+            decision,
+            self.config.rgb_points_per_side,
+        )
+
+    def _update_map(
+        self,
+        ep: _Episode,
+        wp: WaypointCandidates,
+        position: np.ndarray,
+        heading: float,
+        views: torch.Tensor,
+        visited_feature: torch.Tensor,
+    ) -> tuple[CandidateNodes, list[int]]:
+        """The representation's candidate (and lookahead) nodes of the waypoints that land on
+        the navigable floor, added to the episode's map where the agent now is; returns the
+        nodes and the map node of each candidate."""
+        keep = wp.mask[0]
+        a = wp.angles[0][keep].float()
+        r = wp.distances[0][keep].float()
+        cand_xy = position[None, :2] + r.numpy()[:, None] * np.stack(
+            [np.cos(heading + a.numpy()), np.sin(heading + a.numpy())], -1
+        )
+        ok = torch.from_numpy(ep.env.world.is_navigable(cand_xy.reshape(-1, 2)))
+        if not bool(ok.all()):
+            logger.debug("dropped %d off-floor candidates", int((~ok).sum()))
+        a, r = a[ok], r[ok]
+        query = CandidateQuery(torch.as_tensor(position, dtype=torch.float32), heading, views, a, r)
+        nodes: CandidateNodes = self._representation(ep)(query, self.models.policy.encode_views)
+        tmap = ep.tmap
+        tmap.clear_lookahead()
+        tmap.arrive(position, feature=visited_feature, target=None)
+        cand_ids = tmap.add_candidates(
+            nodes.positions.detach().cpu().numpy().astype(np.float64),
+            list(nodes.features),
+            parent=tmap.current,
+        )
+        look_pos = nodes.lookahead_positions.detach().cpu().numpy().astype(np.float64)
+        for m, cid in enumerate(cand_ids):
+            sel = (nodes.lookahead_parent == m).nonzero().flatten().tolist()
+            if sel and tmap.kind(cid) == NodeKind.CANDIDATE:
+                tmap.add_lookahead(cid, look_pos[sel], [nodes.lookahead_features[i] for i in sel])
+        return nodes, cand_ids
+
+    def _action_scores(
+        self, out: Any, batch: Any, decision: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(scores, act_scores)``: the differentiable action scores of the configured rule
+        (STOP against the candidates, the paper's path-branch max, or candidates only) and
+        their detached copy with STOP masked in the first ``no_stop_decisions`` decisions."""
+        cfg = self.config
         if cfg.branch_max and cfg.stop_against == "candidates":
             scores = stop_then_branch_log_probs(
                 out.logits, out.branch_logits, batch.kinds, batch.mask
@@ -842,46 +797,55 @@ class LookaheadAgent:
             can_move = torch.isfinite(act_scores[:, 1:]).any(dim=1)
             act_scores = act_scores.clone()
             act_scores[can_move, 0] = -math.inf
-        result: dict[str, Any] = {
-            "scores": act_scores,
-            "train_scores": scores,
-            "actions": act_scores.argmax(dim=1),
-            "node_ids": node_ids,
-            "records": records,
-        }
-        if trace:
-            result["traces"] = [
-                self._trace(ep, decision, *pending[j], act_scores[j]) for j, ep in enumerate(active)
-            ]
-        if train:
-            n = batch.mask.shape[1]
-            gd = torch.stack(
-                [F.pad(g.float(), (0, n - g.shape[0]), value=math.inf) for g in goal_d]
-            ).to(device)
-            gd = torch.nan_to_num(gd, nan=math.inf)
-            ad = torch.tensor(agent_d, device=device)
-            teacher, stop = teacher_targets(
-                gd,
-                batch.kinds,
-                batch.mask,
-                ad,
-                cfg.stop_distance,
-                cfg.success_distance if cfg.teacher_stop_when_no_closer else None,
-            )
-            if cfg.target == "soft":
-                target = nearest_candidate_target(gd, batch.kinds, batch.mask, stop=stop)
-                loss = soft_target_loss(scores, target) * len(active)
-            else:
-                hard = nearest_unvisited_target(gd, batch.kinds, batch.mask, stop=stop)
-                loss = hard_target_loss(out.logits, hard) * len(active)
-            if cfg.match_weight > 0:
-                match = self._match_loss(active, words_all, tmask, batch, out, idx)
-                if match is not None:
-                    loss = loss + cfg.match_weight * match * len(active)
-                    result["match_loss"] = float(match.detach())
-            result["loss"] = loss
-            result["teacher"] = teacher
-        return result
+        return scores, act_scores
+
+    def _imitation(
+        self,
+        result: _Decision,
+        active: list[_Episode],
+        positions: np.ndarray,
+        batch: Any,
+        out: Any,
+        scores: torch.Tensor,
+        words_all: torch.Tensor,
+        tmask: torch.Tensor,
+        idx: torch.Tensor,
+    ) -> None:
+        """The teacher's actions and the decision's loss (summed over its episodes) into
+        ``result``."""
+        cfg = self.config
+        device = scores.device
+        n = batch.mask.shape[1]
+        goal_d = [torch.as_tensor(self._goal_distance(ep, ep.tmap.positions)) for ep in active]
+        gd = torch.stack(
+            [F.pad(g.float(), (0, n - g.shape[0]), value=math.inf) for g in goal_d]
+        ).to(device)
+        gd = torch.nan_to_num(gd, nan=math.inf)
+        ad = torch.tensor(
+            [float(self._goal_distance(ep, positions[j][None])[0]) for j, ep in enumerate(active)],
+            device=device,
+        )
+        teacher, stop = teacher_targets(
+            gd,
+            batch.kinds,
+            batch.mask,
+            ad,
+            cfg.stop_distance,
+            cfg.success_distance if cfg.teacher_stop_when_no_closer else None,
+        )
+        if cfg.target == "soft":
+            target = nearest_candidate_target(gd, batch.kinds, batch.mask, stop=stop)
+            loss = soft_target_loss(scores, target) * len(active)
+        else:
+            hard = nearest_unvisited_target(gd, batch.kinds, batch.mask, stop=stop)
+            loss = hard_target_loss(out.logits, hard) * len(active)
+        if cfg.match_weight > 0:
+            match = self._match_loss(active, words_all, tmask, batch, out, idx)
+            if match is not None:
+                loss = loss + cfg.match_weight * match * len(active)
+                result.match_loss = float(match.detach())
+        result.loss = loss
+        result.teacher = teacher
 
     def _trace(
         self,

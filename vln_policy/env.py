@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -50,7 +50,6 @@ __all__ = [
     "EnvConfig",
     "Observation",
     "VLNEnv",
-    "VectorEnv",
     "actions_to_target",
     "controller_action",
 ]
@@ -533,48 +532,3 @@ class VLNEnv:
             success_distance=self.config.success_distance,
             goal_distances=d_goal,
         )
-
-
-class VectorEnv:
-    """Several :class:`VLNEnv` stepped one after another (no processes).
-
-    Args:
-        pairs: ``(world, episode)`` or ``(world, episode, ground_truth)`` tuples.
-        config: shared settings.
-    """
-
-    def __init__(self, pairs: Sequence[tuple[Any, ...]], config: EnvConfig | None = None):
-        if len(pairs) == 0:
-            raise ValueError("pairs: expected at least one (world, episode) pair, got none")
-        self.envs = [VLNEnv(*p[:2], config, *p[2:3]) for p in pairs]
-
-    def __len__(self) -> int:
-        return len(self.envs)
-
-    def reset(self) -> list[Observation]:
-        return [e.reset() for e in self.envs]
-
-    def step(
-        self, actions: Sequence[Action | int]
-    ) -> tuple[list[Observation], list[bool], list[dict[str, Any]]]:
-        """One action per environment; finished environments ignore theirs (done stays True)."""
-        if len(actions) != len(self.envs):
-            raise ValueError(
-                f"actions: expected {len(self.envs)} actions (one per env), got {len(actions)}"
-            )
-        obs, dones, infos = [], [], []
-        for env, a in zip(self.envs, actions, strict=True):
-            if env.done:
-                obs.append(env.observe())
-                dones.append(True)
-                infos.append({"collided": False, "n_steps": len(env.actions), "finished": True})
-                continue
-            o, d, i = env.step(a)
-            obs.append(o)
-            dones.append(d)
-            infos.append(i)
-        return obs, dones, infos
-
-    @property
-    def done(self) -> bool:
-        return all(e.done for e in self.envs)

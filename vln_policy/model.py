@@ -67,10 +67,6 @@ __all__ = [
     "PolicyModel",
     "path_branch_scores",
     "stop_then_branch_log_probs",
-    "soft_target_loss",
-    "hard_target_loss",
-    "nearest_candidate_target",
-    "nearest_unvisited_target",
     "save_policy",
     "load_policy",
 ]
@@ -718,97 +714,6 @@ class PolicyModel(nn.Module):
         branch = path_branch_scores(node_logits, graph.kinds, graph.parent, mask)
         branch_logits = torch.cat([raw[:, :1], branch], dim=1)
         return PolicyOutput(logits, branch_logits, states)
-
-
-# ----------------------------------------------------------------------------- targets and losses
-
-
-def nearest_candidate_target(
-    goal_distances: torch.Tensor,
-    kinds: torch.Tensor,
-    mask: torch.Tensor,
-    stop: torch.Tensor | None = None,
-    temperature: float | None = None,
-) -> torch.Tensor:
-    """Soft-target distribution over STOP and candidates ``[batch, 1 + n_nodes]``.
-
-    With ``temperature=None`` it is one-hot on the candidate nearest the goal (the teacher's
-    choice); with a temperature, ``softmax(-goal_distance / temperature)`` over candidates. A
-    row with ``stop`` True (the teacher stops) is one-hot on column 0, and so is a row without
-    any candidate.
-
-    Args:
-        goal_distances: ``[batch, n_nodes]`` geodesic distance of each node to the goal (m).
-        kinds: ``[batch, n_nodes]`` `NodeKind` values.
-        mask: ``[batch, n_nodes]`` bool, real nodes.
-        stop: optional ``[batch]`` bool, rows where the target is STOP.
-        temperature: optional metres.
-    """
-    if temperature is not None and not (temperature > 0):
-        raise ValueError(f"temperature: expected None or a number > 0, got {temperature!r}")
-    is_cand = (kinds.long() == int(NodeKind.CANDIDATE)) & mask.bool()
-    d = torch.where(
-        is_cand, goal_distances.float(), torch.full_like(goal_distances.float(), math.inf)
-    )
-    batch, n = d.shape
-    target = torch.zeros(batch, 1 + n, device=d.device)
-    has = is_cand.any(dim=1)
-    if temperature is None:
-        best = d.argmin(dim=1)
-        target[torch.arange(batch, device=d.device), best + 1] = 1.0
-    else:
-        target[:, 1:] = torch.softmax(-d / temperature, dim=1).nan_to_num(0.0)
-    to_stop = ~has if stop is None else (~has | stop.bool())
-    target[to_stop] = 0.0
-    target[to_stop, 0] = 1.0
-    return target
-
-
-def nearest_unvisited_target(
-    goal_distances: torch.Tensor,
-    kinds: torch.Tensor,
-    mask: torch.Tensor,
-    stop: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Hard target ``[batch]`` int64 in score columns: the unvisited node (candidate or
-    lookahead) nearest the goal, as ``node + 1``; 0 (STOP) where ``stop`` or no such node."""
-    unvisited = (kinds.long() != int(NodeKind.VISITED)) & mask.bool()
-    d = torch.where(
-        unvisited, goal_distances.float(), torch.full_like(goal_distances.float(), math.inf)
-    )
-    target = d.argmin(dim=1) + 1
-    to_stop = ~unvisited.any(dim=1)
-    if stop is not None:
-        to_stop = to_stop | stop.bool()
-    return torch.where(to_stop, torch.zeros_like(target), target)
-
-
-def soft_target_loss(branch_logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of path-branch scores against a target distribution.
-
-    Args:
-        branch_logits: ``[batch, 1 + n_nodes]`` (`PolicyOutput.branch_logits`, ``-inf`` allowed
-            where the target is 0).
-        target: ``[batch, 1 + n_nodes]`` rows summing to 1 (`nearest_candidate_target`).
-
-    Returns:
-        Scalar mean over the batch (differentiable in ``branch_logits``).
-    """
-    if branch_logits.shape != target.shape:
-        raise ValueError(
-            f"target: expected shape {list(branch_logits.shape)}, got {list(target.shape)}"
-        )
-    logp = torch.log_softmax(branch_logits, dim=1)
-    terms = torch.where(target > 0, target * logp, torch.zeros_like(logp))
-    return -terms.sum(dim=1).mean()
-
-
-def hard_target_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of node scores ``[batch, 1 + n_nodes]`` against target columns
-    ``[batch]`` (`nearest_unvisited_target`; -100 = ignore). Scalar mean."""
-    if target.shape != logits.shape[:1]:
-        raise ValueError(f"target: expected shape [{logits.shape[0]}], got {list(target.shape)}")
-    return F.cross_entropy(logits, target.long(), ignore_index=-100)
 
 
 # ----------------------------------------------------------------------------- checkpoints

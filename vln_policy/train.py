@@ -34,7 +34,7 @@ and ``policy.pt`` (final model).
 
 Waypoint predictor (`train_waypoints`, `WaypointTrainConfig`): panoramas at random navigable
 points of the train houses, targets from the occupancy grid's free distance
-(`vln_policy.agent.free_distances` -> `waypoint_targets`), BCE loss; reports the recall of
+(`vln_policy.waypoints.free_distances` -> `waypoint_targets`), BCE loss; reports the recall of
 navigable directions on held-out houses (`waypoint_recall`).
 """
 
@@ -58,7 +58,8 @@ import torch
 from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions
 from hnr_taichi.files import atomic_write_json, remove_stale_temporaries, trim_jsonl
 from hnr_taichi.runlog import SCHEMAS, TensorBoardLog
-from vln_policy.agent import VARIANTS, AgentConfig, LookaheadAgent, NavigationModels
+from vln_policy.agent import VARIANTS, AgentConfig, LookaheadAgent
+from vln_policy.checkpoints import build_models
 from vln_policy.env import CONTROLLERS, EnvConfig, VLNEnv
 from vln_policy.episodes import read_episodes
 from vln_policy.episodes.generator import world_for_scene
@@ -66,7 +67,6 @@ from vln_policy.model import POLICY_MODEL_NAME, PolicyConfig, PolicyModel, save_
 from vln_policy.waypoints import (
     WaypointPredictor,
     WaypointPredictorConfig,
-    load_waypoint_predictor,
     save_waypoint_predictor,
     waypoint_loss,
     waypoint_recall,
@@ -78,10 +78,7 @@ __all__ = [
     "WaypointTrainConfig",
     "train_policy",
     "train_waypoints",
-    "build_models",
-    "load_hnr",
     "write_run_info",
-    "load_policy_checkpoint",
 ]
 
 logger = logging.getLogger(__name__)
@@ -199,48 +196,6 @@ def write_run_info(out: Path, config: Any, **extra: Any) -> Path:
         **extra,
     }
     return atomic_write_json(out / "config.json", info, indent=2, default=str)
-
-
-def build_models(
-    clip: str,
-    waypoints: str | None = None,
-    hnr: str | None = None,
-    policy: PolicyModel | None = None,
-    device: str = "cpu",
-) -> NavigationModels:
-    """Load CLIP, the waypoint predictor and HNR from specs / checkpoint paths."""
-    from hnr_taichi.clip import ClipEncoder, load_clip
-
-    encoder = ClipEncoder(load_clip(clip, device=device))
-    wp = load_waypoint_predictor(waypoints) if waypoints else None
-    model = None
-    model = load_hnr(hnr, device) if hnr else None
-    return NavigationModels(encoder, policy, wp, model)  # type: ignore[arg-type]
-
-
-def load_hnr(path: str | Path, device: str = "cpu") -> Any:
-    """An HNR checkpoint for navigation: eval mode, bf16 autocast where the device has
-    bfloat16 matrix instructions (outputs within cosine 0.9999 of fp32, see hnr-bench
-    --model), fp32 otherwise."""
-    from hnr_taichi.clip import bf16_supported
-    from hnr_taichi.model import HNR
-
-    model = HNR.load(path, map_location=device).eval()
-    return model.set_precision("bf16" if bf16_supported(device) else "fp32")
-
-
-def load_policy_checkpoint(path: str | Path) -> tuple[PolicyModel, dict[str, Any]]:
-    """Load a policy checkpoint written by `train_policy`: ``(model in eval mode, meta)``;
-    ``meta`` has ``agent`` (AgentConfig fields), ``clip``, ``waypoints``, ``hnr``,
-    ``iteration``. Raises ValueError (naming the file) for another model's checkpoint."""
-    ckpt = load_checkpoint(path, expected_model=POLICY_MODEL_NAME)
-    try:
-        model = PolicyModel(PolicyConfig(**ckpt.config))
-        model.load_state_dict(ckpt.state["model"])
-    except (TypeError, ValueError, RuntimeError, KeyError) as exc:
-        raise ValueError(f"checkpoint file {str(path)!r}: not a loadable policy ({exc})") from exc
-    meta = {k: v for k, v in ckpt.state.items() if k not in ("model", "optimizer")}
-    return model.eval(), meta
 
 
 class _Distributed:
@@ -557,7 +512,7 @@ class WaypointTrainConfig:
 
 
 def _waypoint_data(scenes, houses_dir, n_per, resolution, seed, progress, desc):
-    from vln_policy.agent import free_distances
+    from vln_policy.waypoints import free_distances
 
     depths, frees = [], []
     it = scenes

@@ -38,8 +38,9 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -61,6 +62,8 @@ __all__ = [
     "waypoint_recall",
     "save_waypoint_predictor",
     "load_waypoint_predictor",
+    "free_distances",
+    "occupancy_waypoints",
 ]
 
 logger = logging.getLogger(__name__)
@@ -621,3 +624,58 @@ def load_waypoint_predictor(
             f"checkpoint file {str(path)!r}: not a loadable waypoint predictor ({exc})"
         ) from exc
     return model.eval()
+
+
+# ----------------------------------------------------------------------------- oracle
+
+
+def free_distances(
+    world: Any,
+    positions: np.ndarray,
+    headings: np.ndarray,
+    n_angles: int = N_ANGLES,
+    max_range: float = 3.25,
+    step: float = 0.05,
+) -> np.ndarray:
+    """How far the agent can go along each angle bin before leaving the navigable floor.
+
+    Args:
+        world: the world (its occupancy grid decides).
+        positions: ``[n, 3]`` floor points.
+        headings: ``[n]`` radians; bin ``a`` is the direction ``heading + a * 2 pi / n_angles``.
+        max_range: metres probed (3 m plus the targets' clearance).
+        step: probe spacing in metres.
+
+    Returns:
+        ``[n, n_angles]`` float32 metres (``max_range`` where nothing blocks).
+    """
+    p = np.asarray(positions, np.float64).reshape(-1, 3)
+    h = np.asarray(headings, np.float64).reshape(-1)
+    if len(h) != len(p):
+        raise ValueError(f"headings: expected {len(p)} values (one per position), got {len(h)}")
+    radii = np.arange(step, max_range + 1e-9, step)
+    ang = h[:, None] + np.arange(n_angles) * (2.0 * math.pi / n_angles)  # [n, A]
+    xy = (
+        p[:, None, None, :2]
+        + radii[None, None, :, None] * np.stack([np.cos(ang), np.sin(ang)], -1)[:, :, None, :]
+    )  # [n, A, R, 2]
+    ok = world.is_navigable(xy.reshape(-1, 2)).reshape(len(p), n_angles, len(radii))
+    blocked = ~ok
+    first = np.where(blocked.any(-1), blocked.argmax(-1), len(radii))  # index of first blocked
+    free = np.where(first > 0, radii[np.maximum(first - 1, 0)], 0.0)
+    free = np.where(first == len(radii), max_range, free)
+    return free.astype(np.float32)
+
+
+def occupancy_waypoints(
+    world: Any,
+    positions: np.ndarray,
+    headings: np.ndarray,
+    max_candidates: int = 5,
+    threshold: float = 0.3,
+) -> WaypointCandidates:
+    """Waypoints from the occupancy grid (the predictor's training targets, then NMS): the
+    oracle used when no trained waypoint predictor is available, and by the tests."""
+    free = torch.from_numpy(free_distances(world, positions, headings))
+    heat = waypoint_targets(free).heatmap
+    return nms_waypoints(heat, max_candidates=max_candidates, threshold=threshold)

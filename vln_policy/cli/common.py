@@ -139,8 +139,8 @@ def load_setup(
         ValueError: a checkpoint of another model (the message names the file and the model).
     """
     from hnr_taichi.clip import ClipEncoder, load_clip
+    from vln_policy.checkpoints import load_policy_checkpoint
     from vln_policy.model import PolicyConfig, PolicyModel
-    from vln_policy.train import load_policy_checkpoint
     from vln_policy.waypoints import load_waypoint_predictor
 
     if variant not in VARIANTS:
@@ -209,7 +209,7 @@ def load_setup(
     hnr_model = None
     if variant == "hnr_lookahead":
         from hnr_taichi.model import HNR, HNRConfig
-        from vln_policy.train import load_hnr
+        from vln_policy.checkpoints import load_hnr
 
         if hnr is not None and Path(hnr).is_file():
             hnr_model = load_hnr(hnr)

@@ -81,8 +81,8 @@ def evaluate_lookahead_depth(
     """The comparison above on ``episodes`` (those with more than ``observed`` path nodes);
     ``world_for(episode)`` gives its `World`. Returns the JSON-ready summary."""
     from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud
-    from vln_policy.agent import AgentConfig, free_distances, lift_observation
-    from vln_policy.waypoints import waypoint_recall, waypoint_targets
+    from vln_policy.agent import AgentConfig, lift_observation
+    from vln_policy.waypoints import free_distances, waypoint_recall, waypoint_targets
 
     if observed < 1:
         raise ValueError(f"observed: expected an int >= 1, got {observed!r}")
@@ -165,9 +165,9 @@ def evaluate_lookahead_depth(
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from hnr_taichi.clip import ClipEncoder, load_clip
+    from vln_policy.checkpoints import load_hnr
     from vln_policy.episodes.generator import world_for_scene
     from vln_policy.episodes.r2r import read_episodes
-    from vln_policy.train import load_hnr
     from vln_policy.waypoints import load_waypoint_predictor
 
     if args.limit < 1:

@@ -301,8 +301,8 @@ def _run(args, t_start: float) -> int:
 def _auto_variant(policy: Path | None) -> str:
     """The variant the given policy was trained for; without one, the method's own variant
     (HNR lookahead) when its policy is shipped, else single-view."""
+    from vln_policy.checkpoints import load_policy_checkpoint
     from vln_policy.cli.common import default_policy_path
-    from vln_policy.train import load_policy_checkpoint
 
     path = policy
     if path is None:
