@@ -6,4 +6,4 @@ python scripts/eval_hnr.py --checkpoint assets/hnr/hnr_small.pt --out runs/hnr_e
 from hnr_taichi.cli.evaluate import main
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

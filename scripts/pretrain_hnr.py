@@ -7,4 +7,4 @@ torchrun --nproc-per-node 2 scripts/pretrain_hnr.py --run-dir runs/hnr_ddp
 from hnr_taichi.cli.pretrain import main
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

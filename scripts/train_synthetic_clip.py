@@ -7,4 +7,4 @@ python scripts/train_synthetic_clip.py eval --weights synthetic
 from hnr_taichi.clip.train import main
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -9,7 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
-from hnr_taichi.cli.evaluate import BIN_NAMES, EvalConfig, adapt_k, evaluate, main
+from hnr_taichi.cli.evaluate import BIN_NAMES, EvalConfig, adapt_k, evaluate, run_cli
 from hnr_taichi.model import HNR, HNRConfig
 
 D = 512
@@ -49,7 +49,7 @@ def test_eval_writes_json_and_png_with_all_bins(tmp_path):
     args = ["--checkpoint", str(ckpt), "--no-pos-checkpoint", str(nopos), "--out", str(out)]
     for key, value in TINY.items():
         args += [f"--{key.replace('_', '-')}", str(value)]
-    result = main(args)
+    assert main(args) == 0  # the exit status of a successful run
     saved = json.loads((out / "eval.json").read_text())
     assert saved["bins"] == list(BIN_NAMES) == ["0-1", "1-2", "2-3", "3-4", "4-5", "5+"]
     for level in ("view", "region"):
@@ -58,7 +58,7 @@ def test_eval_writes_json_and_png_with_all_bins(tmp_path):
             assert len(series) == 6
             assert all(v is None or -1.0 <= v <= 1.0 for v in series)
         assert len(saved[level]["count"]) == 6
-    assert sum(saved["view"]["count"]) == result["n_future_views"] > 0
+    assert sum(saved["view"]["count"]) == saved["n_future_views"] > 0
     k_view = saved["ablations"]["k_view"]
     assert set(k_view) == {"1", "2", "4", "6"}
     assert k_view["6"] is None and k_view["4"] == saved["view"]["hnr"]

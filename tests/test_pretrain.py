@@ -206,3 +206,17 @@ def test_default_house_seeds_are_disjoint_from_every_held_out_set():
     ev = EvalConfig()
     held = set(range(ev.eval_seed, ev.eval_seed + ev.n_houses))
     assert train and not train & val_unseen and not train & held
+
+
+def test_console_entry_point_exits_0_and_prints_one_summary_line(tmp_path, capsys):
+    from hnr_taichi.cli.pretrain import main
+
+    argv = ["--run-dir", str(tmp_path / "cli")]
+    for key, value in {**TINY, "steps": 1}.items():
+        argv += [f"--{key.replace('_', '-')}", str(value)]
+    assert main(argv) == 0
+    out = capsys.readouterr()
+    assert out.out.count("hnr-pretrain: step 1") == 1 and "HNR(" not in out.out + out.err
+    # a missing checkpoint to resume is one line and status 1
+    assert main([*argv, "--run-dir", str(tmp_path / "none"), "--resume"]) == 1
+    assert "hnr-pretrain: error:" in capsys.readouterr().err

@@ -432,8 +432,20 @@ def _table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    """Command-line entry point (options generated from :class:`EvalConfig`)."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point (options generated from :class:`EvalConfig`): writes
+    ``eval.json`` and ``eval.png``; returns the exit status (0; 1 with one line for a bad
+    checkpoint or configuration)."""
+    try:
+        run_cli(argv)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"hnr-eval: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_cli(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """`main`'s work; returns the evaluation result (what ``eval.json`` holds)."""
     import tyro
 
     import hnr_taichi
@@ -455,4 +467,4 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -67,8 +67,19 @@ def run(cfg: PretrainConfig) -> PretrainResult:
             bar.close()
 
 
-def main(argv: Sequence[str] | None = None) -> PretrainResult:
-    """Command-line entry point (options generated from :class:`PretrainConfig`)."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point (options generated from :class:`PretrainConfig`); returns the
+    exit status (0; 1 with one line for a bad configuration or a missing checkpoint)."""
+    try:
+        run_cli(argv)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"hnr-pretrain: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_cli(argv: Sequence[str] | None = None) -> PretrainResult:
+    """`main`'s work; returns the :class:`PretrainResult`."""
     import tyro
 
     args = list(sys.argv[1:] if argv is None else argv)
@@ -93,4 +104,4 @@ def main(argv: Sequence[str] | None = None) -> PretrainResult:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1584,8 +1584,20 @@ class ExportConfig:
     output: str = ""  # target ("" = assets/clip/synthetic_clip.pt)
 
 
-def main(argv: Sequence[str] | None = None) -> Any:
-    """Command line: ``train``, ``eval`` or ``export`` (``--help`` lists every option)."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: ``train``, ``eval`` or ``export`` (``--help`` lists every option); returns
+    the exit status (0; 1 with one line for a bad configuration or file)."""
+    try:
+        run_cli(argv)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"hnr-train-clip: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_cli(argv: Sequence[str] | None = None) -> Any:
+    """`main`'s work; returns what the subcommand produced (the training or evaluation
+    record, or the exported file's path)."""
     import tyro
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -1606,4 +1618,4 @@ def main(argv: Sequence[str] | None = None) -> Any:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    raise SystemExit(main())
