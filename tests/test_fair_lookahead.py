@@ -215,3 +215,28 @@ def test_checkpoints_before_the_fairness_settings_keep_their_behaviour(tmp_path)
         assert getattr(setup.config, key) == value
     fresh = dataclasses.replace(AgentConfig(), variant="gt_lookahead")
     assert fresh.stop_against == "candidates" and fresh.lookahead_max_turn_deg == 90.0
+
+
+def test_candidate_keeps_the_current_view_facing_it():
+    """With keep_current_view the candidate's panorama is encoded together with the current
+    view single-view would use for it (so ground-truth lookahead carries single-view's
+    information), at single-view's angle."""
+    seen = {}
+
+    def encoder(views, mask, angles):
+        seen.setdefault("calls", []).append((views.clone(), mask.clone(), angles.clone()))
+        return views.mean(dim=1)
+
+    q = _query(angles_deg=(0.0, 95.0), dists=(2.0, 2.0))
+    wp = _waypoints([0.0], [1.5])
+    GroundTruthLookaheadRepresentation(FakeRenderer(), wp, keep_current_view=True)(q, encoder)
+    views, mask, angles = seen["calls"][0]  # the candidates' panoramas
+    assert views.shape[:2] == (2, 13) and mask.all()
+    # the 13th view is the current view facing the candidate: 0 deg -> view 0, 95 -> view 3
+    torch.testing.assert_close(views[:, 12, 0], q.view_features[[0, 3], 0])
+    torch.testing.assert_close(angles[:, 12], torch.tensor([0.0, -5.0]) * DEG)
+    seen.clear()
+    GroundTruthLookaheadRepresentation(FakeRenderer(), wp)(q, encoder)
+    assert seen["calls"][0][0].shape[:2] == (2, 12)
+    with pytest.raises(TypeError, match="keep_current_view"):
+        GroundTruthLookaheadRepresentation(FakeRenderer(), wp, keep_current_view=1)

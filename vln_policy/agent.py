@@ -129,6 +129,8 @@ class AgentConfig:
     # candidate is nearer the goal than the agent (False: only within stop_distance)
     success_distance: float = 3.0  # the episode's success radius (m), for the teacher
     match_weight: float = 0.0  # training: weight of the instruction-map matching loss (0: off)
+    candidate_keeps_current_view: bool = True  # lookahead variants: a candidate's panorama
+    # is encoded with the current view facing it (False: the rendered panorama only)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -169,7 +171,12 @@ class AgentConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
-        for name in ("branch_max", "lookahead_beyond_candidate", "teacher_stop_when_no_closer"):
+        for name in (
+            "branch_max",
+            "lookahead_beyond_candidate",
+            "teacher_stop_when_no_closer",
+            "candidate_keeps_current_view",
+        ):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         if self.stop_against not in STOP_AGAINST:
@@ -405,6 +412,7 @@ class LookaheadAgent:
             "max_lookahead": cfg.max_lookahead,
             "max_turn": math.radians(cfg.lookahead_max_turn_deg),
             "beyond_candidate": cfg.lookahead_beyond_candidate,
+            "keep_current_view": cfg.candidate_keeps_current_view,
         }
 
         def lookahead_waypoints(depth: torch.Tensor) -> WaypointCandidates:

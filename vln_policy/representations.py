@@ -253,6 +253,7 @@ class _LookaheadRepresentation(CandidateRepresentation):
         exclude_radius: float = 0.5,
         max_turn: float = math.pi,
         beyond_candidate: bool = False,
+        keep_current_view: bool = False,
     ) -> None:
         """
         Args:
@@ -265,6 +266,9 @@ class _LookaheadRepresentation(CandidateRepresentation):
             max_turn: radians in ``(0, pi]``: lookahead waypoints at most this far from the
                 candidate's direction of travel (``pi``: any direction).
             beyond_candidate: keep only waypoints farther from the agent than their candidate.
+            keep_current_view: encode the current view facing each candidate with its
+                rendered panorama (a 13th view, at its angle from the candidate's heading), so
+                the candidate carries what single-view's candidate carries, and more.
         """
         if not callable(renderer):
             raise TypeError(f"renderer: expected a callable, got {type(renderer).__name__}")
@@ -284,6 +288,9 @@ class _LookaheadRepresentation(CandidateRepresentation):
             raise ValueError(f"max_turn: expected radians in (0, pi], got {max_turn!r}")
         if not isinstance(beyond_candidate, bool):
             raise TypeError(f"beyond_candidate: expected a bool, got {beyond_candidate!r}")
+        if not isinstance(keep_current_view, bool):
+            raise TypeError(f"keep_current_view: expected a bool, got {keep_current_view!r}")
+        self.keep_current_view = keep_current_view
         self.max_turn = float(max_turn)
         self.beyond_candidate = beyond_candidate
         self._forward_only = self.max_turn < math.pi or beyond_candidate
@@ -331,8 +338,16 @@ class _LookaheadRepresentation(CandidateRepresentation):
                 f"renderer: expected depth of shape [{n}, 12, H, W], got {list(depth.shape)}"
             )
         pano_angles = (torch.arange(N_VIEWS, device=device).float() * VIEW_STEP)[None].expand(n, -1)
-        pano_mask = torch.ones(n, N_VIEWS, dtype=torch.bool, device=device)
-        features = encoder(views, pano_mask, pano_angles)
+        pano_views = views
+        if self.keep_current_view:  # + the current view facing the candidate (single-view's)
+            cand_angles = query.candidate_angles.float().to(device)
+            k = torch.round(torch.remainder(cand_angles, 2 * math.pi) / VIEW_STEP).long() % N_VIEWS
+            current = query.view_features.to(device=device, dtype=views.dtype)[k][:, None]
+            pano_views = torch.cat([views, current], dim=1)
+            facing = _wrap(k.float() * VIEW_STEP - cand_angles)[:, None]
+            pano_angles = torch.cat([pano_angles, facing], dim=1)
+        pano_mask = torch.ones(pano_views.shape[:2], dtype=torch.bool, device=device)
+        features = encoder(pano_views, pano_mask, pano_angles)
 
         wp = self._predict_waypoints(depth)  # best first
         keep = wp.mask.to(device)

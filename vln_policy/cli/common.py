@@ -51,6 +51,7 @@ LEGACY_AGENT_SETTINGS = {
     "lookahead_max_turn_deg": 180.0,
     "lookahead_beyond_candidate": False,
     "teacher_stop_when_no_closer": False,
+    "candidate_keeps_current_view": False,
 }
 
 
