@@ -432,12 +432,14 @@ class LookaheadAgent:
             def render(positions: torch.Tensor, headings: torch.Tensor) -> RenderedPanoramas:
                 last["positions"] = positions.detach().cpu().numpy()
                 last["headings"] = headings.detach().cpu().numpy()
+                # the occupancy oracle places lookahead nodes without depth: no RGB-D render
+                occupancy = cfg.waypoint_source == "occupancy"
                 with torch.no_grad():
                     out = hnr.render_panoramas(
                         prepared,
                         positions,
                         headings,
-                        depth_resolution=cfg.lookahead_depth_resolution,
+                        depth_resolution=None if occupancy else cfg.lookahead_depth_resolution,
                         rgb_cloud=ep.rgb_cloud,
                     )
                 s = cfg.waypoint_depth_size
