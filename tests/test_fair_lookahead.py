@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given
@@ -240,3 +241,46 @@ def test_candidate_keeps_the_current_view_facing_it():
     assert seen["calls"][0][0].shape[:2] == (2, 12)
     with pytest.raises(TypeError, match="keep_current_view"):
         GroundTruthLookaheadRepresentation(FakeRenderer(), wp, keep_current_view=1)
+
+
+def test_stop_token_distances_are_the_current_nodes():
+    """stop_distances="current": STOP sits where the agent is (its GASA distances are those of
+    the agent's node); "zero" (the default of older checkpoints) keeps DUET's zeros."""
+    from vln_policy.graph import TopologicalMap
+    from vln_policy.model import PolicyConfig, PolicyModel, collate_graphs, graph_sample_from_map
+
+    tmap = TopologicalMap()
+    tmap.arrive([0.0, 0.0, 0.0], feature=torch.zeros(16), target=None)
+    tmap.add_candidates(
+        [[2.0, 0.0, 0.0], [0.0, 3.0, 0.0]], [torch.ones(16), torch.ones(16)], parent=0
+    )
+    tmap.arrive([2.0, 0.0, 0.0], feature=torch.zeros(16), target=None)
+    batch = collate_graphs([graph_sample_from_map(tmap, np.array([2.0, 0.0, 0.0]), 0.0)])
+    seen = {}
+    for mode in ("zero", "current"):
+        cfg = PolicyConfig(
+            hidden_size=16,
+            n_layers=1,
+            n_heads=2,
+            ffn_size=16,
+            text_dim=8,
+            view_dim=16,
+            instruction_layers=0,
+            panorama_layers=0,
+            stop_distances=mode,
+        )
+        model = PolicyModel(cfg).eval()
+        original = model.graph_encoder.forward
+
+        def spy(x, words, word_mask, dist, full_mask, _mode=mode, _orig=original):
+            seen[_mode] = dist.clone()
+            return _orig(x, words, word_mask, dist, full_mask)
+
+        model.graph_encoder.forward = spy
+        model(torch.zeros(1, 3, 16), torch.ones(1, 3, dtype=torch.bool), batch)
+    assert torch.all(seen["zero"][0, 0, 1:] == 0)
+    cur = int(torch.argmin(batch.rel_pos[0, :, 0]))
+    torch.testing.assert_close(seen["current"][0, 0, 1:], batch.distances[0, cur].float())
+    torch.testing.assert_close(seen["current"][0, 1:, 0], batch.distances[0, cur].float())
+    with pytest.raises(ValueError, match="stop_distances"):
+        PolicyConfig(stop_distances="far")

@@ -110,6 +110,8 @@ class PolicyConfig:
     distance_scale: float = 5.0  # metres; distances are divided by it in embeddings and GASA
     debug: bool = False  # value checks that cost a device sync (parents, empty texts on GPU)
     match_head: bool = False  # an instruction-map matching head (the auxiliary loss of training)
+    stop_distances: str = "zero"  # GASA distances of the STOP token: "zero" to every node
+    # (DUET / ETPNav's padding) or "current": those of the agent's node (STOP = stay there)
 
     def __post_init__(self) -> None:
         for name, low in (
@@ -134,6 +136,10 @@ class PolicyConfig:
         s = self.distance_scale
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not (s > 0 and s < math.inf):
             raise ValueError(f"distance_scale: expected a finite number > 0 (m), got {s!r}")
+        if self.stop_distances not in ("zero", "current"):
+            raise ValueError(
+                f"stop_distances: expected 'zero' or 'current', got {self.stop_distances!r}"
+            )
         for name in ("debug", "match_head"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
@@ -704,8 +710,14 @@ class PolicyModel(nn.Module):
         x = self.node_drop(self.node_norm(x))
         full_mask = torch.cat([torch.ones(batch, 1, dtype=torch.bool, device=device), mask], 1)
         dist = F.pad(graph.distances.float(), (1, 0, 1, 0), value=0.0)  # stop: 0 to every node
-        dist[:, 1:, 0] = torch.where(mask, 0.0, math.inf)
-        dist[:, 0, 1:] = torch.where(mask, 0.0, math.inf)
+        stop_row = torch.zeros_like(graph.distances[:, 0].float())
+        if c.stop_distances == "current":  # the agent's node: the real node nearest the agent
+            near = graph.rel_pos[..., 0].float().masked_fill(~mask, math.inf)
+            cur = near.argmin(dim=1)
+            stop_row = graph.distances.float()[torch.arange(batch, device=device), cur]
+            stop_row = torch.nan_to_num(stop_row, posinf=0.0)
+        dist[:, 1:, 0] = torch.where(mask, stop_row, math.inf)
+        dist[:, 0, 1:] = torch.where(mask, stop_row, math.inf)
         states = self.graph_encoder(x, words, word_mask.bool(), dist, full_mask)
         raw = self.score_head(states).squeeze(-1)  # [batch, 1 + n]
         scorable = mask & (graph.kinds != int(NodeKind.VISITED))

@@ -125,6 +125,7 @@ class PolicyTrainConfig:
     atlas: str | None = None  # feature atlas folder of the training houses (None: render live)
     controller: str = "actions"  # "actions" (low-level controller) or "graph" (placed at nodes)
     match_weight: float = 0.0  # instruction-map matching loss weight (0: off; > 0 adds the head)
+    stop_distances: str = "current"  # STOP's GASA distances: the agent's node's, or "zero"
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -178,6 +179,7 @@ class PolicyTrainConfig:
             text_dim=int(clip.text_width),
             view_dim=int(clip.embed_dim),
             match_head=self.match_weight > 0,
+            stop_distances=self.stop_distances,
         )
 
     def teacher_probability(self, iteration: int) -> float:
