@@ -161,13 +161,6 @@ def _load_model(path: str) -> tuple[HNR, Any]:
 # ----------------------------------------------------------------------------- sampling
 
 
-def _bin_of(distance: float) -> int:
-    for b in range(len(BIN_NAMES)):
-        if BIN_EDGES[b] <= distance < BIN_EDGES[b + 1]:
-            return b
-    return len(BIN_NAMES) - 1
-
-
 def _walk(world: Any, rng: np.random.Generator, cfg: EvalConfig) -> list[np.ndarray]:
     """A random walk of ``observe_steps`` navigable points (straight navigable moves)."""
     occ = world.occupancy

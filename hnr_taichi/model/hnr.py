@@ -176,10 +176,6 @@ class HNR(nn.Module):
             return contextlib.nullcontext()
         return torch.autocast(self._device.type, dtype=torch.bfloat16)
 
-    def build_grid(self, cloud: FeatureCloud) -> HashGrid:
-        """The hash grid of ``cloud`` (reuse it across calls while the cloud is unchanged)."""
-        return self.prepare(cloud).grid
-
     def prepare(self, cloud: FeatureCloud, grid: HashGrid | None = None) -> PreparedCloud:
         """The cloud cast to the model's dtype / device with its grid (reusable across calls)."""
         return prepare_cloud(cloud, self.cfg, self._dtype, self._device, grid)

@@ -429,12 +429,6 @@ class OccupancyGrid:
             raise
         return float(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1).sum())
 
-    # ------------------------------------------------------------------ io
-    def to_image(self) -> np.ndarray:
-        """``[ny, nx]`` uint8 picture (row 0 = largest y): 0 blocked, 128 free, 255 navigable."""
-        img = np.where(self.navigable, 255, np.where(self.free, 128, 0)).astype(np.uint8)
-        return img.T[::-1]
-
 
 def _probe_columns(
     scene: o3d.t.geometry.RaycastingScene,
