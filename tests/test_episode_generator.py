@@ -273,3 +273,31 @@ def test_workers_give_the_same_split(world):
     assert _digest(two) == _digest(one)
     with pytest.raises(ValueError, match="workers"):
         generate_split([world], cfg, "train", workers=0)
+
+
+def test_shipped_val_unseen_v2_needs_lookahead_and_matches_its_houses():
+    """The 300-path set for the retrained policies: 10 held-out mesh-version-2 houses, targets
+    hidden from the previous node's panorama, disjoint from every training house set."""
+    from hnr_taichi.pretrain import PretrainConfig
+    from hnr_taichi.world import assets_dir
+
+    d = assets_dir() / "episodes_v2"
+    eps = read_episodes(d / "val_unseen.json.gz")
+    gts = read_ground_truth(d / "val_unseen_gt.json.gz")
+    manifest = json.loads((d / "val_unseen_manifest.json").read_text())
+    assert len({e.trajectory_id for e in eps}) >= 300 and len({e.scene_id for e in eps}) >= 10
+    assert set(eps.ids) == set(gts.records)
+    assert manifest["generator_config"]["hidden_targets"] is True
+    stats = manifest["stats"]
+    assert stats["landmark_in_previous_panorama_fraction"] == 0.0
+    assert stats["stop_object_in_last_panorama_fraction"] == 0.0
+    seeds = set(manifest["house_seeds"])
+    assert not seeds & set(PretrainConfig().house_seeds())
+    assert not seeds & set(range(2000, 2080))  # the ten-times-data HNR run's houses
+    for scene in sorted({e.scene_id for e in eps})[:3]:
+        ep = next(e for e in eps if e.scene_id == scene)
+        w = world_for_scene(scene, d / "houses")
+        assert w.spec.mesh_version == 2
+        assert w.is_navigable(ep.start_position_array[None])[0]
+        end = gts.get(ep.episode_id).locations_array[-1]
+        assert np.linalg.norm(end[:2] - ep.goal_position[:2]) <= 0.4
