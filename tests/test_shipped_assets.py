@@ -33,3 +33,15 @@ def test_shipped_hnr_checkpoint(name, main_config):
     assert ckpt.state["step"] == 2093 and ckpt.state["stats"]
     diff = {k: v for k, v in ckpt.config.items() if main_config.get(k) != v}
     assert diff == SHIPPED[name]
+
+
+def test_shipped_hnr_v3_belongs_to_clip_v2_and_differs_only_as_its_note_says(main_config):
+    """hnr_small_v3.pt: the small config with the 16 densest samples per ray, 11,000 steps,
+    64,049 future views, against CLIP version 2."""
+    clip_v2 = HNR_DIR.parent / "clip" / "synthetic_clip_v2.pt"
+    ckpt = load_checkpoint(HNR_DIR / "hnr_small_v3.pt", expected_model="hnr")
+    assert ckpt.extra["clip_sha256"] == clip_file_sha256(str(clip_v2))
+    assert ckpt.extra["clip_sha256"] != clip_file_sha256("synthetic")
+    assert ckpt.state["step"] == 11000 and int(ckpt.state["stats"]["n_views"]) >= 60000
+    diff = {k: v for k, v in ckpt.config.items() if main_config.get(k) != v}
+    assert diff == {"densest_per_ray": 16}
