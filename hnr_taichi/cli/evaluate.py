@@ -429,12 +429,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point (options generated from :class:`EvalConfig`): writes
     ``eval.json`` and ``eval.png``; returns the exit status (0; 1 with one line for a bad
     checkpoint or configuration)."""
-    try:
-        run_cli(argv)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"hnr-eval: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    from hnr_taichi.cli import exit_status
+
+    return exit_status("hnr-eval", run_cli, argv)
 
 
 def run_cli(argv: Sequence[str] | None = None) -> dict[str, Any]:

@@ -70,12 +70,9 @@ def run(cfg: PretrainConfig) -> PretrainResult:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point (options generated from :class:`PretrainConfig`); returns the
     exit status (0; 1 with one line for a bad configuration or a missing checkpoint)."""
-    try:
-        run_cli(argv)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"hnr-pretrain: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    from hnr_taichi.cli import exit_status
+
+    return exit_status("hnr-pretrain", run_cli, argv)
 
 
 def run_cli(argv: Sequence[str] | None = None) -> PretrainResult:

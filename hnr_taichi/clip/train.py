@@ -1587,12 +1587,9 @@ class ExportConfig:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: ``train``, ``eval`` or ``export`` (``--help`` lists every option); returns
     the exit status (0; 1 with one line for a bad configuration or file)."""
-    try:
-        run_cli(argv)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"hnr-train-clip: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    from hnr_taichi.cli import exit_status
+
+    return exit_status("hnr-train-clip", run_cli, argv)
 
 
 def run_cli(argv: Sequence[str] | None = None) -> Any:
