@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import socket
 from pathlib import Path
 
 import pytest
@@ -146,12 +145,6 @@ def test_time_budget_stops_and_checkpoints(tmp_path, encoder):
     assert (tmp_path / "budget" / CHECKPOINT_NAME).is_file()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out: str) -> None:
     os.environ.update(
         MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
@@ -170,11 +163,11 @@ def _ddp_worker(rank: int, world: int, port: int, cfg_dict: dict, out: str) -> N
         dist.destroy_process_group()
 
 
-def test_two_process_ddp_stays_in_sync(tmp_path):
+def test_two_process_ddp_stays_in_sync(tmp_path, free_port):
     cfg = _cfg(tmp_path, "ddp", n_houses=2, steps=2)
     torch.multiprocessing.spawn(
         _ddp_worker,
-        args=(2, _free_port(), dataclasses.asdict(cfg), str(tmp_path)),
+        args=(2, free_port, dataclasses.asdict(cfg), str(tmp_path)),
         nprocs=2,
         join=True,
     )

@@ -250,7 +250,7 @@ def test_open_recorded_reads_the_settings_and_checks_the_clip(setup, tmp_path):
 # ----------------------------------------------------------------------------- training
 
 
-def _train_cfg(root, atlas_dir, out, **kw):
+def _train_cfg(root, atlas_dir, out, tiny, **kw):
     from vln_policy.train import PolicyTrainConfig
 
     base = dict(
@@ -260,21 +260,11 @@ def _train_cfg(root, atlas_dir, out, **kw):
         clip=str(root / "clip.pt"),
         iterations=2,
         batch_size=2,
-        max_decisions=2,
-        resolution=RES,
-        hidden_size=32,
-        n_layers=1,
-        n_heads=2,
-        ffn_size=32,
-        teacher_start=0.5,
-        teacher_end=0.5,
-        checkpoint_every=1,
-        progress=False,
         tensorboard=False,
         atlas=str(atlas_dir),
         controller="graph",
     )
-    return PolicyTrainConfig(**{**base, **kw})
+    return PolicyTrainConfig(**{**tiny, **base, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -313,14 +303,20 @@ def _ddp_train(rank, world_size, port, cfg_dict, out):
         dist.destroy_process_group()
 
 
-def test_atlas_training_resumes_exactly(train_root, tmp_path):
+def test_atlas_training_resumes_exactly(train_root, tmp_path, tiny_policy_training):
     from vln_policy.checkpoints import load_policy_checkpoint
     from vln_policy.train import train_policy
 
     atlas_dir = train_root / "atlas"
-    train_policy(_train_cfg(train_root, atlas_dir, tmp_path / "once", iterations=3))
-    train_policy(_train_cfg(train_root, atlas_dir, tmp_path / "twice", iterations=1))
-    train_policy(_train_cfg(train_root, atlas_dir, tmp_path / "twice", iterations=3))
+    train_policy(
+        _train_cfg(train_root, atlas_dir, tmp_path / "once", tiny_policy_training, iterations=3)
+    )
+    train_policy(
+        _train_cfg(train_root, atlas_dir, tmp_path / "twice", tiny_policy_training, iterations=1)
+    )
+    train_policy(
+        _train_cfg(train_root, atlas_dir, tmp_path / "twice", tiny_policy_training, iterations=3)
+    )
     a, _ = load_policy_checkpoint(tmp_path / "once" / "policy.pt")
     b, meta = load_policy_checkpoint(tmp_path / "twice" / "policy.pt")
     for k, v in a.state_dict().items():
@@ -328,21 +324,19 @@ def test_atlas_training_resumes_exactly(train_root, tmp_path):
     assert meta["train_config"]["atlas"] == str(atlas_dir)
 
 
-def test_atlas_training_refuses_another_resolution(train_root, tmp_path):
+def test_atlas_training_refuses_another_resolution(train_root, tmp_path, tiny_policy_training):
     from vln_policy.train import train_policy
 
-    cfg = _train_cfg(train_root, train_root / "atlas", tmp_path / "res")
+    cfg = _train_cfg(train_root, train_root / "atlas", tmp_path / "res", tiny_policy_training)
     with pytest.raises(ValueError, match="resolution"):
         train_policy(dataclasses.replace(cfg, resolution=2 * RES))
 
 
-def test_two_process_ddp_training_stays_in_sync(train_root, tmp_path):
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    cfg = _train_cfg(train_root, train_root / "atlas", tmp_path / "ddp")
+def test_two_process_ddp_training_stays_in_sync(
+    train_root, tmp_path, tiny_policy_training, free_port
+):
+    port = free_port
+    cfg = _train_cfg(train_root, train_root / "atlas", tmp_path / "ddp", tiny_policy_training)
     torch.multiprocessing.spawn(
         _ddp_train,
         args=(2, port, dataclasses.asdict(cfg), str(tmp_path)),

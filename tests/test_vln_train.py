@@ -23,7 +23,7 @@ from vln_policy.waypoints import load_waypoint_predictor
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> dict:
+def data(tmp_path_factory, tiny_policy_training) -> dict:
     root = tmp_path_factory.mktemp("vln_train")
     world = tiny_world()
     eps = tiny_episodes(world, 3, seed=1)
@@ -35,6 +35,7 @@ def data(tmp_path_factory) -> dict:
         "episodes": str(root / "train.json.gz"),
         "houses": str(houses),
         "clip": str(root / "clip.pt"),
+        "tiny": tiny_policy_training,
     }
 
 
@@ -46,17 +47,7 @@ def _cfg(data, out: Path, iterations: int, **kw) -> PolicyTrainConfig:
         clip=data["clip"],
         iterations=iterations,
         batch_size=1,
-        max_decisions=2,
-        resolution=56,
-        hidden_size=32,
-        n_layers=1,
-        n_heads=2,
-        ffn_size=32,
-        teacher_start=0.5,
-        teacher_end=0.5,
-        checkpoint_every=1,
-        progress=False,
-        **kw,
+        **{**data["tiny"], **kw},
     )
 
 

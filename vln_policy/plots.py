@@ -308,6 +308,29 @@ def _strip(views: np.ndarray) -> np.ndarray:
     return np.concatenate(list(v), axis=1)
 
 
+def _view_captions(
+    ax: Any,
+    texts: Sequence[str],
+    view_width: float,
+    y: float,
+    fontsize: float,
+    alpha: float,
+    pad: float,
+) -> None:
+    """One white caption on a dark box at the bottom of each view of a strip of views."""
+    for k, text in enumerate(texts):
+        ax.text(
+            (k + 0.5) * view_width,
+            y,
+            text,
+            ha="center",
+            va="bottom",
+            fontsize=fontsize,
+            color="white",
+            bbox={"fc": "black", "alpha": alpha, "pad": pad, "ec": "none"},
+        )
+
+
 def _image_row(ax: Any, views: np.ndarray, name: str, colour: str = "black") -> None:
     strip = _strip(views)
     ax.imshow(strip, interpolation="nearest" if strip.shape[0] < 64 else "antialiased")
@@ -396,17 +419,8 @@ def decision_figure(
             fontsize=9,
             loc="left",
         )
-        for k in range(N_VIEWS):
-            ax.text(
-                (k + 0.5) * strip_w,
-                obs.rgb.shape[1] * 0.97,
-                f"{30 * k} deg",
-                ha="center",
-                va="bottom",
-                fontsize=7,
-                color="white",
-                bbox={"fc": "black", "alpha": 0.45, "pad": 1, "ec": "none"},
-            )
+        captions = [f"{30 * k} deg" for k in range(N_VIEWS)]
+        _view_captions(ax, captions, strip_w, obs.rgb.shape[1] * 0.97, 7, 0.45, 1)
         for cv in candidates:
             k = int(round(cv.angle_deg / 30.0)) % N_VIEWS
             colour = MAP_COLOURS["agent"] if cv.chosen else "#8A4B00"
@@ -466,17 +480,8 @@ def decision_figure(
                     if r == 1 and cv.cosine is not None:
                         pw = _strip(images).shape[1] / N_VIEWS
                         ph = np.asarray(images).shape[1]
-                        for k, v in enumerate(np.asarray(cv.cosine, float)):
-                            a.text(
-                                (k + 0.5) * pw,
-                                ph * 0.97,
-                                f"cos {v:.2f}",
-                                ha="center",
-                                va="bottom",
-                                fontsize=6.5,
-                                color="white",
-                                bbox={"fc": "black", "alpha": 0.5, "pad": 0.8, "ec": "none"},
-                            )
+                        captions = [f"cos {v:.2f}" for v in np.asarray(cv.cosine, float)]
+                        _view_captions(a, captions, pw, ph * 0.97, 6.5, 0.5, 0.8)
                 y -= view_in
             y -= 0.12
         if not candidates:
