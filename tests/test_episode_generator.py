@@ -301,3 +301,39 @@ def test_shipped_val_unseen_v2_needs_lookahead_and_matches_its_houses():
         assert w.is_navigable(ep.start_position_array[None])[0]
         end = gts.get(ep.episode_id).locations_array[-1]
         assert np.linalg.norm(end[:2] - ep.goal_position[:2]) <= 0.4
+
+
+def test_house_cache_resumes_and_regenerates_what_changed(
+    tmp_path, world, split, monkeypatch, caplog
+):
+    """A killed run resumes from the houses it finished; an entry whose bytes or inputs changed
+    is generated again, with a warning naming it."""
+    import vln_policy.episodes.generator as gen
+
+    first = generate_split([world], CFG, "val_unseen", cache_dir=tmp_path)
+    assert _digest(first) == _digest(split)
+    entries = sorted(tmp_path.glob("*.pkl"))
+    assert len(entries) == 1
+
+    def boom(*args, **kwargs):
+        raise AssertionError("generated again")
+
+    with monkeypatch.context() as m:  # a cached house is read, not generated
+        m.setattr(gen, "generate_house_episodes", boom)
+        again = generate_split([world], CFG, "val_unseen", cache_dir=tmp_path)
+    assert _digest(again) == _digest(split)
+
+    blob = bytearray(entries[0].read_bytes())
+    blob[-2] ^= 0xFF  # corrupt the entry
+    entries[0].write_bytes(bytes(blob))
+    with caplog.at_level("WARNING"):
+        fixed = generate_split([world], CFG, "val_unseen", cache_dir=tmp_path)
+    assert "checksum" in caplog.text and entries[0].name in caplog.text
+    assert _digest(fixed) == _digest(split)
+
+    caplog.clear()  # another config is another entry's inputs: not read from this one
+    other = GeneratorConfig(seed=4, paths_per_house=3)
+    with caplog.at_level("WARNING"):
+        changed = generate_split([world], other, "val_unseen", cache_dir=tmp_path)
+    assert "other inputs" in caplog.text
+    assert _digest(changed) == _digest(generate_split([world], other, "val_unseen"))

@@ -27,17 +27,20 @@ Everything is seeded: the same config and houses give the same episodes.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
+import pickle
 import re
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.world import HouseObject, World, assets_dir, load_house_spec
 from vln_policy.episodes.r2r import ACTIONS, Episode, Goal, GroundTruth
 from vln_policy.episodes.reference import walk_reference
@@ -671,6 +674,60 @@ def generate_house_episodes(
     return paths
 
 
+class _HouseCache:
+    """One file per finished house: its paths, keyed by everything they depend on.
+
+    The key is the SHA-256 of the generator config, the split, the house key, the house spec,
+    the instruction templates and this module's source; the entry's own SHA-256 sits in a JSON
+    sidecar written after it, so a torn or edited entry is detected and generated again.
+    """
+
+    def __init__(self, root: str | Path, config: GeneratorConfig, split: str) -> None:
+        self.root = Path(root)
+        templates = Path(config.templates) if config.templates else None
+        self._base = {
+            "config": json.dumps(asdict(config), sort_keys=True, default=str),
+            "split": split,
+            "templates": hashlib.sha256(
+                (templates or assets_dir() / "instruction_templates.json").read_bytes()
+            ).hexdigest(),
+            "source": hashlib.sha256(Path(__file__).read_bytes()).hexdigest(),
+        }
+
+    def _digest(self, world: World, key: int) -> str:
+        spec = world.spec.to_json() if world.spec is not None else ""
+        blob = json.dumps({**self._base, "key": key, "spec": spec}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+    def _files(self, world: World, key: int) -> tuple[Path, Path]:
+        stem = f"{world.name}_k{key}"
+        return self.root / f"{stem}.pkl", self.root / f"{stem}.json"
+
+    def load(self, world: World, key: int) -> list[GeneratedPath] | None:
+        data, meta = self._files(world, key)
+        if not meta.is_file():
+            return None
+        try:
+            info = json.loads(meta.read_text())
+            blob = data.read_bytes()
+        except (OSError, ValueError):
+            info, blob = {}, b""
+        if info.get("inputs") != self._digest(world, key):
+            logger.warning("house cache %s: made from other inputs, generating again", data)
+            return None
+        if info.get("sha256") != hashlib.sha256(blob).hexdigest():
+            logger.warning("house cache %s: contents changed (checksum), generating again", data)
+            return None
+        return pickle.loads(blob)
+
+    def store(self, world: World, key: int, paths: list[GeneratedPath]) -> None:
+        data, meta = self._files(world, key)
+        blob = pickle.dumps(paths, protocol=pickle.HIGHEST_PROTOCOL)
+        atomic_write_bytes(data, blob)
+        info = {"inputs": self._digest(world, key), "sha256": hashlib.sha256(blob).hexdigest()}
+        atomic_write_bytes(meta, (json.dumps(info) + "\n").encode())
+
+
 def _house_worker(
     spec: Any, name: str, config: GeneratorConfig, split: str, key: int
 ) -> list[GeneratedPath]:
@@ -689,6 +746,7 @@ def generate_split(
     house_keys: list[int] | None = None,
     progress: Any = None,
     workers: int = 1,
+    cache_dir: str | Path | None = None,
 ) -> GeneratedSplit:
     """Episodes of one split over ``worlds`` (scene ids are the worlds' names).
 
@@ -697,6 +755,8 @@ def generate_split(
     streams; ``progress(world_name, n_paths)`` is called after each house when given.
     ``workers > 1`` generates the houses in that many processes (each house's paths depend
     only on the config, the split and its key, so the split is the same for any count).
+    ``cache_dir`` keeps each house's paths as it finishes (a killed run resumes from the houses
+    it had; an entry made from other inputs or whose bytes changed is generated again).
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
@@ -708,25 +768,38 @@ def generate_split(
         if w.spec is None:
             raise ValueError(f"worlds: expected generated houses with a spec, got {w.name!r}")
     out = GeneratedSplit()
-    if workers > 1 and len(worlds) > 1:
+    cache = _HouseCache(cache_dir, config, split) if cache_dir is not None else None
+    per_house: list[list[GeneratedPath] | None] = [
+        cache.load(w, key) if cache is not None else None
+        for w, key in zip(worlds, keys, strict=True)
+    ]
+    todo = [h for h, paths in enumerate(per_house) if paths is None]
+    if workers > 1 and len(todo) > 1:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(
-            min(workers, len(worlds)), mp_context=mp.get_context("spawn")
+            min(workers, len(todo)), mp_context=mp.get_context("spawn")
         ) as pool:
-            futures = [
-                pool.submit(_house_worker, w.spec, w.name, config, split, key)
-                for w, key in zip(worlds, keys, strict=True)
-            ]
-            per_house = [f.result() for f in futures]
+            futures = {
+                pool.submit(
+                    _house_worker, worlds[h].spec, worlds[h].name, config, split, keys[h]
+                ): h
+                for h in todo
+            }
+            for fut in as_completed(futures):
+                h = futures[fut]
+                per_house[h] = fut.result()
+                if cache is not None:
+                    cache.store(worlds[h], keys[h], per_house[h])
     else:
-        per_house = None
-    for h, (world, key) in enumerate(zip(worlds, keys, strict=True)):
-        if per_house is not None:
-            paths = per_house[h]
-        else:
-            paths = generate_house_episodes(world, config, split, key, templates)
+        for h in todo:
+            per_house[h] = generate_house_episodes(worlds[h], config, split, keys[h], templates)
+            if cache is not None:
+                cache.store(worlds[h], keys[h], per_house[h])
+    for h, world in enumerate(worlds):
+        paths = per_house[h]
+        assert paths is not None
         out.failed_paths += config.paths_per_house - len(paths)
         for p in paths:
             out.paths.append(p)

@@ -91,6 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--templates", type=str, default=None, help="instruction template JSON")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--workers", type=int, default=1, help="houses generated in parallel")
+    p.add_argument(
+        "--house-cache",
+        type=Path,
+        default=None,
+        help="folder that keeps each finished house's paths (default: OUT/.houses_cache); a "
+        "killed run started again with the same arguments resumes from the houses it had",
+    )
     _add_fields(p, GeneratorConfig)
     _add_fields(p, DatasetConfig)
     return p
@@ -159,7 +166,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"[{split}] {name}: {n} paths", flush=True)
 
         try:
-            result = generate_split(worlds, gcfg, split, seeds, progress, workers=args.workers)
+            result = generate_split(
+                worlds,
+                gcfg,
+                split,
+                seeds,
+                progress,
+                workers=args.workers,
+                cache_dir=(args.house_cache or out / ".houses_cache") / split,
+            )
         except ValueError as exc:
             print(f"make-episodes: error: {exc}", file=sys.stderr)
             return 2
