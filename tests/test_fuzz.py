@@ -130,7 +130,9 @@ def test_fuzz_build_hash_grid(points, cell):
     if grid is None:
         return
     n = points.shape[0]
-    assert grid.n_points == n and grid.table_size & (grid.table_size - 1) == 0
+    assert grid.n_points == n and grid.layout in ("dense", "hash")
+    if grid.layout == "hash":
+        assert grid.table_size & (grid.table_size - 1) == 0
     assert int(grid.cell_count.sum()) == n
     order = grid.order.long()
     assert torch.equal(torch.sort(order).values, torch.arange(n))

@@ -26,32 +26,39 @@ def indoor():
     return pts, queries
 
 
+@pytest.mark.parametrize("layout", ["dense", "hash"])
 @pytest.mark.parametrize(("k", "radius", "cell"), [(4, 1.0, 1.0), (16, 0.2, 0.2), (1, 0.5, 0.3)])
-def test_knn_indoor_matches_reference(indoor, k, radius, cell):
+def test_knn_indoor_matches_reference(indoor, k, radius, cell, layout):
     pts, queries = indoor
-    grid = ht.build_hash_grid(pts, cell)
+    grid = ht.build_hash_grid(pts, cell, layout=layout)
+    assert grid.layout == layout
     nb = ht.radius_knn(grid, queries, k, radius)
     _assert_same(nb, reference.radius_knn(pts, queries, k, radius))
     assert nb.counts.max() >= min(k, 4)  # the workload finds neighbourhoods
     assert (nb.counts == 0).any()  # and free-space samples with none
 
 
-def test_grid_cells_are_contiguous_and_deterministic():
+@pytest.mark.parametrize("layout", ["dense", "hash"])
+def test_grid_cells_are_contiguous_and_deterministic(layout):
     pts = workloads.indoor_cloud(3000, seed=1)
-    grid = ht.build_hash_grid(pts, 0.5)
-    again = ht.build_hash_grid(pts, 0.5)
+    grid = ht.build_hash_grid(pts, 0.5, layout=layout)
+    again = ht.build_hash_grid(pts, 0.5, layout=layout)
     for a, b in zip(grid, again, strict=True):
         if isinstance(a, torch.Tensor):
             assert torch.equal(a, b)
-    # each occupied cell's points sit in its slot's contiguous range
+    # each occupied cell's points sit in its slot's contiguous range (alone in the dense
+    # layout; sharing it with colliding cells in the hash layout)
     groups = reference.cell_groups(pts, 0.5)
-    from hnr_taichi.kernels.neighbors import hash_cells
-
     for cell, members in list(groups.items())[:200]:
-        slot = int(hash_cells(torch.tensor([cell]), grid.table_size)[0])
+        slot = int(grid.slots(torch.tensor([cell]))[0])
         lo = int(grid.cell_start[slot])
         hi = lo + int(grid.cell_count[slot])
-        assert set(members) <= set(grid.order[lo:hi].tolist())
+        if layout == "dense":
+            assert set(members) == set(grid.order[lo:hi].tolist())
+        else:
+            assert set(members) <= set(grid.order[lo:hi].tolist())
+    # the sentinel slot (outside the dense box) is empty and has no occupied neighbour
+    assert int(grid.cell_count[-1]) == 0 and int(grid.neighbor_mask[-1]) == 0
     assert int(grid.cell_count.sum()) == pts.shape[0]
     assert torch.equal(grid.sorted_points, pts[grid.order])
     # chunk boxes contain their points
@@ -93,21 +100,54 @@ def test_empty_cloud_and_empty_queries():
     assert nb.idx.shape == (0, 4) and nb.counts.shape == (0,)
 
 
-def test_float64_and_radius_larger_than_cell():
+@pytest.mark.parametrize("layout", ["dense", "hash"])
+def test_float64_and_radius_larger_than_cell(layout):
     g = torch.Generator().manual_seed(0)
     pts = torch.rand(500, 3, generator=g, dtype=torch.float64) * 3
-    q = torch.rand(200, 3, generator=g, dtype=torch.float64) * 3
-    grid = ht.build_hash_grid(pts, 0.25)  # radius spans 3 cells each way
-    _assert_same(ht.radius_knn(grid, q, 5, 0.7), reference.radius_knn(pts, q, 5, 0.7))
+    # queries beyond the dense box too: the stencil's cells outside it map to the empty slot
+    q = torch.rand(200, 3, generator=g, dtype=torch.float64) * 4.4 - 0.7
+    grid = ht.build_hash_grid(pts, 0.25, layout=layout)  # radius spans 3 cells each way
+    nb = ht.radius_knn(grid, q, 5, 0.7)
+    _assert_same(nb, reference.radius_knn(pts, q, 5, 0.7))
+    outside = ((q < 0) | (q > 3)).any(1)
+    assert (nb.counts[outside] > 0).sum() > 10
 
 
-def test_negative_and_large_coordinates():
+@pytest.mark.parametrize("layout", ["dense", "hash"])
+def test_negative_and_large_coordinates(layout):
     g = torch.Generator().manual_seed(1)
     pts = (torch.rand(2000, 3, generator=g, dtype=torch.float64) - 0.5) * 8 + 1e5
     q = pts[:300] + (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * 0.3
     pts, q = -pts, -q
-    grid = ht.build_hash_grid(pts, 0.4)
+    grid = ht.build_hash_grid(pts, 0.4, layout=layout)
     _assert_same(ht.radius_knn(grid, q, 4, 0.4), reference.radius_knn(pts, q, 4, 0.4))
+
+
+def test_layout_choice_and_errors():
+    g = torch.Generator().manual_seed(4)
+    compact = torch.rand(1000, 3, generator=g) * 4  # 18^3 padded cells of 0.25 m
+    assert ht.build_hash_grid(compact, 0.25).layout == "dense"
+    sparse = torch.cat([compact, torch.full((1, 3), 500.0)])  # a far outlier: a huge box
+    grid = ht.build_hash_grid(sparse, 0.25)
+    assert grid.layout == "hash" and grid.table_size & (grid.table_size - 1) == 0
+    q = torch.rand(300, 3, generator=g) * 4
+    _assert_same(ht.radius_knn(grid, q, 4, 0.3), reference.radius_knn(sparse, q, 4, 0.3))
+    with pytest.raises(ValueError, match="layout: expected one of"):
+        ht.build_hash_grid(compact, 0.25, layout="octree")
+    with pytest.raises(ValueError, match="layout: 'dense' needs"):
+        ht.build_hash_grid(sparse, 0.01, layout="dense")
+
+
+def test_warm_start_is_exact_in_any_query_order(indoor):
+    """Each query's bound starts from its predecessor's neighbours: the result is the same
+    whatever the order (the work differs), so permuted queries give permuted rows."""
+    pts, queries = indoor
+    grid = ht.build_hash_grid(pts, 0.2)
+    nb = ht.radius_knn(grid, queries, 8, 0.2)
+    perm = torch.randperm(queries.shape[0], generator=torch.Generator().manual_seed(0))
+    nbp = ht.radius_knn(grid, queries[perm], 8, 0.2)
+    for a, b in zip(nbp, nb, strict=True):
+        assert torch.equal(a, b[perm])
 
 
 def test_hash_collisions_do_not_duplicate_neighbours(monkeypatch):
@@ -117,7 +157,7 @@ def test_hash_collisions_do_not_duplicate_neighbours(monkeypatch):
     monkeypatch.setattr(kmod, "table_size_for", lambda occupied: 16)
     g = torch.Generator().manual_seed(2)
     pts = torch.rand(4000, 3, generator=g) * 40
-    grid = ht.build_hash_grid(pts, 0.5)
+    grid = ht.build_hash_grid(pts, 0.5, layout="hash")
     assert grid.table_size == 16
     q = torch.rand(500, 3, generator=g) * 40
     nb = ht.radius_knn(grid, q, 8, 1.4)
@@ -147,10 +187,11 @@ def clouds(draw):
     st.floats(0.05, 2.0),
     st.floats(0.07, 2.0),  # radius / cell <= 2 / 0.07 < MAX_STENCIL_EXTENT = 32
     st.randoms(use_true_random=False),
+    st.sampled_from(["auto", "hash"]),
 )
-def test_knn_properties(cloud, k, radius, cell, rnd):
+def test_knn_properties(cloud, k, radius, cell, rnd, layout):
     pts, q = cloud
-    nb = ht.radius_knn(ht.build_hash_grid(pts, cell), q, k, radius)
+    nb = ht.radius_knn(ht.build_hash_grid(pts, cell, layout=layout), q, k, radius)
     _assert_same(nb, reference.radius_knn(pts, q, k, radius))
     # neighbours lie within the radius, and when counts < k none is missing
     valid = nb.idx >= 0

@@ -1,14 +1,27 @@
-"""Spatial-hash neighbour kernels (private).
+"""Neighbour-grid kernels (private).
 
-The grid is built in torch (cell keys, a stable key sort and per-slot counts: a counting sort
-whose output order is deterministic); the queries run as Taichi kernels over ndarrays.
+A grid maps each integer cell (ix, iy, iz) of edge ``cell_size`` to a *slot*. Two layouts:
 
-Hash of an integer cell (ix, iy, iz): ``((ix * P1) ^ (iy * P2) ^ (iz * P3)) & (table_size - 1)``
-in 64-bit two's complement arithmetic, identical in torch and in the kernels.
+- dense: the cells of the cloud's bounding box padded by one cell on each side, in row-major
+  order, ``slot = ((ix - ox) * ny + (iy - oy)) * nz + (iz - oz)``; every cell has its own slot,
+  and a cell outside the box maps to the sentinel slot ``nx * ny * nz``, which is empty. Used
+  when the box has at most ``max(8 n, 65,536)`` cells.
+- hash: ``((ix * P1) ^ (iy * P2) ^ (iz * P3)) & (table_size - 1)`` in 64-bit two's complement
+  arithmetic, identical in torch and in the kernels; cells may share a slot. The fallback for
+  sparse clouds in large boxes.
+
+Both share one table format: per slot a point range (points sorted by slot, then by Morton code
+inside the cell), a bounding box and a neighbour-occupancy mask; per chunk of at most ``CHUNK``
+consecutive points a bounding box. The tables are packed into one float buffer (boxes) and one
+int32 buffer (ranges, masks, the sort order), so that a query kernel takes few arguments: a
+launch costs about 40 us per tensor argument on the CPU backend.
 """
 
 import functools
+import math
+from dataclasses import dataclass
 
+import numpy as np
 import taichi as ti
 import torch
 
@@ -18,7 +31,10 @@ P1 = 73856093
 P2 = 19349663
 P3 = 83492791
 
+TILE = 64  # queries walked in order by one thread: each starts from its predecessor's result
+
 _TI_DTYPES = {torch.float32: ti.f32, torch.float64: ti.f64}
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 
 
 def hash_cells(cells: torch.Tensor, table_size: int) -> torch.Tensor:
@@ -27,9 +43,52 @@ def hash_cells(cells: torch.Tensor, table_size: int) -> torch.Tensor:
     return h & (table_size - 1)
 
 
+@dataclass(frozen=True)
+class Layout:
+    """Where cells go: ``dense`` with the padded box's first cell ``origin`` and its ``dims``,
+    or hashed into ``table_size`` (a power of two) slots. ``table_size`` counts the real slots;
+    the tables have one more, the empty sentinel."""
+
+    dense: bool
+    origin: tuple[int, int, int]
+    dims: tuple[int, int, int]
+    table_size: int
+
+    def scalars(self) -> tuple[int, ...]:
+        """The kernels' geometry arguments: hash mask, origin, dims, dense flag."""
+        mask = 0 if self.dense else self.table_size - 1
+        return (mask, *self.origin, *self.dims, int(self.dense))
+
+    def slots(self, cells: torch.Tensor) -> torch.Tensor:
+        """Slots ``[n]`` (int64) of integer cells ``[n, 3]``, as the kernels compute them."""
+        if not self.dense:
+            return hash_cells(cells, self.table_size)
+        local = cells - torch.tensor(self.origin, dtype=torch.int64, device=cells.device)
+        dims = torch.tensor(self.dims, dtype=torch.int64, device=cells.device)
+        inside = ((local >= 0) & (local < dims)).all(1)
+        flat = (local[:, 0] * dims[1] + local[:, 1]) * dims[2] + local[:, 2]
+        return torch.where(inside, flat, torch.full_like(flat, self.table_size))
+
+
 @ti.func
 def _hash(ix: ti.i64, iy: ti.i64, iz: ti.i64, mask: ti.i64) -> ti.i64:
     return ((ix * P1) ^ (iy * P2) ^ (iz * P3)) & mask
+
+
+@ti.func
+def _slot(ix: ti.i64, iy: ti.i64, iz: ti.i64, geo: ti.template()) -> ti.i64:
+    """The slot of cell (ix, iy, iz); ``geo`` = (mask, ox, oy, oz, nx, ny, nz, dense)."""
+    s = ti.cast(0, ti.i64)
+    if geo[7] != 0:
+        lx = ix - geo[1]
+        ly = iy - geo[2]
+        lz = iz - geo[3]
+        s = geo[4] * geo[5] * geo[6]  # the empty sentinel
+        if lx >= 0 and lx < geo[4] and ly >= 0 and ly < geo[5] and lz >= 0 and lz < geo[6]:
+            s = (lx * geo[5] + ly) * geo[6] + lz
+    else:
+        s = _hash(ix, iy, iz, geo[0])
+    return s
 
 
 @functools.cache
@@ -38,40 +97,31 @@ def _gap_funcs(dtype: torch.dtype):
     dt = _TI_DTYPES[dtype]
 
     @ti.func
-    def _box_gap2(
-        lo_x: dt, lo_y: dt, lo_z: dt, hi_x: dt, hi_y: dt, hi_z: dt, px: dt, py: dt, pz: dt
-    ) -> dt:
-        # exact lower bound on the computed distance of any point inside the box: rounding is
-        # monotonic, so it never exceeds a contained point's dx*dx + dy*dy + dz*dz
-        gx = ti.max(lo_x - px, px - hi_x, 0.0)
-        gy = ti.max(lo_y - py, py - hi_y, 0.0)
-        gz = ti.max(lo_z - pz, pz - hi_z, 0.0)
+    def _box_gap2(boxes: ti.template(), lo: ti.i32, hi: ti.i32, px: dt, py: dt, pz: dt) -> dt:
+        # exact lower bound on the computed distance of any point inside the box at boxes[lo..]
+        # and boxes[hi..]: rounding is monotonic, so it never exceeds a contained point's
+        # dx*dx + dy*dy + dz*dz
+        gx = ti.max(boxes[lo] - px, px - boxes[hi], 0.0)
+        gy = ti.max(boxes[lo + 1] - py, py - boxes[hi + 1], 0.0)
+        gz = ti.max(boxes[lo + 2] - pz, pz - boxes[hi + 2], 0.0)
         return gx * gx + gy * gy + gz * gz
+
+    @ti.func
+    def _axis_gap(s: ti.i32, o: dt, cell: dt, tol: dt) -> dt:
+        # distance along one axis from a query at offset o in its cell to the cell s cells
+        # away, shrunk by tol (a conservative lower bound)
+        above = ti.cast(s, dt) * cell - o
+        below = o - ti.cast(s + 1, dt) * cell
+        g = ti.select(s > 0, above, ti.select(s < 0, below, ti.cast(0.0, dt)))
+        return ti.max(g - tol, 0.0)
 
     @ti.func
     def _cell_gap2(
         sx: ti.i32, sy: ti.i32, sz: ti.i32, ox: dt, oy: dt, oz: dt, cell: dt, tol: dt
     ) -> dt:
-        # squared distance from a query at offset (ox, oy, oz) in its cell to the cell at
-        # stencil offset (sx, sy, sz), shrunk by tol (a conservative lower bound)
-        gx = ti.cast(0.0, dt)
-        gy = ti.cast(0.0, dt)
-        gz = ti.cast(0.0, dt)
-        if sx > 0:
-            gx = ti.cast(sx, dt) * cell - ox
-        elif sx < 0:
-            gx = ox - ti.cast(sx + 1, dt) * cell
-        if sy > 0:
-            gy = ti.cast(sy, dt) * cell - oy
-        elif sy < 0:
-            gy = oy - ti.cast(sy + 1, dt) * cell
-        if sz > 0:
-            gz = ti.cast(sz, dt) * cell - oz
-        elif sz < 0:
-            gz = oz - ti.cast(sz + 1, dt) * cell
-        gx = ti.max(gx - tol, 0.0)
-        gy = ti.max(gy - tol, 0.0)
-        gz = ti.max(gz - tol, 0.0)
+        gx = _axis_gap(sx, ox, cell, tol)
+        gy = _axis_gap(sy, oy, cell, tol)
+        gz = _axis_gap(sz, oz, cell, tol)
         return gx * gx + gy * gy + gz * gz
 
     return _box_gap2, _cell_gap2
@@ -79,142 +129,169 @@ def _gap_funcs(dtype: torch.dtype):
 
 @functools.cache
 def _knn_kernel(dtype: torch.dtype, k: int):
-    """Kernel factory: exact k nearest within radius, sorted by (distance, index)."""
+    """Kernel factory: exact k nearest within radius, sorted by (distance, index).
+
+    Queries are taken in tiles of ``TILE`` consecutive queries, walked in order by one thread;
+    each query's search bound starts at the farthest of its predecessor's k neighbours measured
+    from it (k real points lie within that bound, so every point of the result does too), which
+    prunes most cells and chunks from the start where consecutive queries are near each other
+    (samples along a ray). The result does not depend on the bound, only the work does.
+    """
     ensure_init()
     dt = _TI_DTYPES[dtype]
+    _box_gap2, _cell_gap2 = _gap_funcs(dtype)
 
     @ti.func
     def _better(d: dt, i: ti.i32, d2: dt, i2: ti.i32) -> ti.i32:
         return (d < d2) or (d == d2 and i < i2)
 
-    _box_gap2, _cell_gap2 = _gap_funcs(dtype)
-
     @ti.kernel
     def _radius_knn_fwd(
         queries: ti.types.ndarray(dtype=dt, ndim=2),
         points: ti.types.ndarray(dtype=dt, ndim=2),
-        order: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        ftab: ti.types.ndarray(dtype=dt, ndim=1),
+        itab: ti.types.ndarray(dtype=ti.i32, ndim=1),
         stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        mask: ti.i64,
+        ox: ti.i64,
+        oy: ti.i64,
+        oz: ti.i64,
+        nx: ti.i64,
+        ny: ti.i64,
+        nz: ti.i64,
+        dense: ti.i64,
         cell_size: dt,
         r2: dt,
-        mask: ti.i64,
-        out_idx: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        out_idx: ti.types.ndarray(dtype=ti.i64, ndim=2),
         out_dist2: ti.types.ndarray(dtype=dt, ndim=2),
         out_count: ti.types.ndarray(dtype=ti.i64, ndim=1),
     ):
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
         inf = ti.cast(ti.math.inf, dt)
-        for q in range(queries.shape[0]):
-            px = queries[q, 0]
-            py = queries[q, 1]
-            pz = queries[q, 2]
-            fx = ti.floor(px / cell_size)
-            fy = ti.floor(py / cell_size)
-            fz = ti.floor(pz / cell_size)
-            cx = ti.cast(fx, ti.i64)
-            cy = ti.cast(fy, ti.i64)
-            cz = ti.cast(fz, ti.i64)
-            # the query's offset inside its cell, for a memory-free bound on each stencil cell;
-            # tol covers the rounding of point-to-cell assignment
-            ox = px - fx * cell_size
-            oy = py - fy * cell_size
-            oz = pz - fz * cell_size
-            tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
-            # with the 27-cell stencil, only neighbours flagged as occupied are visited, by
-            # iterating over the set bits of the cell's mask (lowest = nearest offset first)
-            n_st = stencil.shape[0]
-            use_mask = n_st == 27
-            nmask = 0
-            if use_mask:
-                nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
-            bd = ti.Vector([inf] * k, dt=dt)
-            bi = ti.Vector([-1] * k, dt=ti.i32)
-            s = -1
-            while True:
+        # offsets into the packed tables (see build_tables)
+        o_chi = offsets[0]
+        o_klo = offsets[1]
+        o_khi = offsets[2]
+        o_co = offsets[3]
+        o_nm = offsets[4]
+        o_ord = offsets[5]
+        n = queries.shape[0]
+        n_st = stencil.shape[0]
+        use_mask = n_st == 27
+        for tile in range((n + TILE - 1) // TILE):
+            seed = ti.Vector([-1] * k, dt=ti.i32)  # sorted positions of the previous result
+            for q in range(tile * TILE, ti.min(tile * TILE + TILE, n)):
+                px = queries[q, 0]
+                py = queries[q, 1]
+                pz = queries[q, 2]
+                # the search bound: the radius, or the farthest of the k seeds if closer
+                bound = r2
+                far = ti.cast(0.0, dt)
+                full = 1
+                for m in ti.static(range(k)):
+                    j = seed[m]
+                    if j < 0:
+                        full = 0
+                    else:
+                        dx = points[j, 0] - px
+                        dy = points[j, 1] - py
+                        dz = points[j, 2] - pz
+                        far = ti.max(far, dx * dx + dy * dy + dz * dz)
+                if full == 1 and far < bound:
+                    bound = far
+                fx = ti.floor(px / cell_size)
+                fy = ti.floor(py / cell_size)
+                fz = ti.floor(pz / cell_size)
+                cx = ti.cast(fx, ti.i64)
+                cy = ti.cast(fy, ti.i64)
+                cz = ti.cast(fz, ti.i64)
+                # the query's offset inside its cell, for a memory-free bound on each stencil
+                # cell; tol covers the rounding of point-to-cell assignment
+                ox_ = px - fx * cell_size
+                oy_ = py - fy * cell_size
+                oz_ = pz - fz * cell_size
+                tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
+                # with the 27-cell stencil only neighbours flagged as occupied are visited, by
+                # iterating over the set bits of the cell's mask (lowest = nearest offset first)
+                nmask = 0
                 if use_mask:
-                    if nmask == 0:
-                        break
-                    low = nmask & (-nmask)
-                    s = 31 - ti.math.clz(low)
-                    nmask = nmask ^ low
-                else:
-                    s += 1
-                    if s >= n_st:
-                        break
-                sx = stencil[s, 0]
-                sy = stencil[s, 1]
-                sz = stencil[s, 2]
-                glb = _cell_gap2(sx, sy, sz, ox, oy, oz, cell_size, tol)
-                c0 = 0
-                c1 = 0
-                slot = ti.cast(0, ti.i64)
-                if glb <= r2 and glb <= bd[k - 1]:
-                    slot = _hash(cx + sx, cy + sy, cz + sz, mask)
-                    c0 = chunk_first[slot]
-                    c1 = chunk_first[slot + 1]
-                if c1 > c0:
-                    lb = _box_gap2(
-                        cell_lo[slot, 0],
-                        cell_lo[slot, 1],
-                        cell_lo[slot, 2],
-                        cell_hi[slot, 0],
-                        cell_hi[slot, 1],
-                        cell_hi[slot, 2],
-                        px,
-                        py,
-                        pz,
-                    )
-                    if lb <= r2 and lb <= bd[k - 1]:
-                        for c in range(c0, c1):
-                            lbc = _box_gap2(
-                                chunk_lo[c, 0],
-                                chunk_lo[c, 1],
-                                chunk_lo[c, 2],
-                                chunk_hi[c, 0],
-                                chunk_hi[c, 1],
-                                chunk_hi[c, 2],
-                                px,
-                                py,
-                                pz,
-                            )
-                            if lbc <= r2 and lbc <= bd[k - 1]:
-                                for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
-                                    dx = points[j, 0] - px
-                                    dy = points[j, 1] - py
-                                    dz = points[j, 2] - pz
-                                    d = dx * dx + dy * dy + dz * dz
-                                    if d <= r2:
-                                        i = order[j]
-                                        if _better(d, i, bd[k - 1], bi[k - 1]):
-                                            # a hash collision can bring a slot twice
-                                            dup = 0
-                                            for m in ti.static(range(k)):
-                                                if bi[m] == i:
-                                                    dup = 1
-                                            if dup == 0:
-                                                bd[k - 1] = d
-                                                bi[k - 1] = i
-                                                for m in ti.static(range(k - 1, 0, -1)):
-                                                    if _better(bd[m], bi[m], bd[m - 1], bi[m - 1]):
-                                                        td = bd[m]
-                                                        bd[m] = bd[m - 1]
-                                                        bd[m - 1] = td
-                                                        t_i = bi[m]
-                                                        bi[m] = bi[m - 1]
-                                                        bi[m - 1] = t_i
-            c = 0
-            for m in ti.static(range(k)):
-                out_idx[q, m] = bi[m]
-                out_dist2[q, m] = bd[m]
-                if bi[m] >= 0:
-                    c += 1
-            out_count[q] = c
+                    nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, geo), ti.i32)]
+                bd = ti.Vector([inf] * k, dt=dt)
+                bi = ti.Vector([-1] * k, dt=ti.i32)
+                bj = ti.Vector([-1] * k, dt=ti.i32)
+                s = -1
+                while True:
+                    if use_mask:
+                        if nmask == 0:
+                            break
+                        low = nmask & (-nmask)
+                        s = 31 - ti.math.clz(low)
+                        nmask = nmask ^ low
+                    else:
+                        s += 1
+                        if s >= n_st:
+                            break
+                    sx = stencil[s, 0]
+                    sy = stencil[s, 1]
+                    sz = stencil[s, 2]
+                    lim = ti.min(bound, bd[k - 1])
+                    glb = _cell_gap2(sx, sy, sz, ox_, oy_, oz_, cell_size, tol)
+                    c0 = 0
+                    c1 = 0
+                    slot = 0
+                    if glb <= lim:
+                        slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, geo), ti.i32)
+                        c0 = itab[slot]
+                        c1 = itab[slot + 1]
+                    if c1 > c0:
+                        if _box_gap2(ftab, 3 * slot, o_chi + 3 * slot, px, py, pz) <= lim:
+                            for c in range(c0, c1):
+                                lim = ti.min(bound, bd[k - 1])
+                                lbc = _box_gap2(ftab, o_klo + 3 * c, o_khi + 3 * c, px, py, pz)
+                                if lbc <= lim:
+                                    for j in range(itab[o_co + c], itab[o_co + c + 1]):
+                                        dx = points[j, 0] - px
+                                        dy = points[j, 1] - py
+                                        dz = points[j, 2] - pz
+                                        d = dx * dx + dy * dy + dz * dz
+                                        if d <= bound:
+                                            i = itab[o_ord + j]
+                                            if _better(d, i, bd[k - 1], bi[k - 1]):
+                                                # a hash collision can bring a cell twice
+                                                dup = 0
+                                                if dense == 0:
+                                                    for m in ti.static(range(k)):
+                                                        if bi[m] == i:
+                                                            dup = 1
+                                                if dup == 0:
+                                                    bd[k - 1] = d
+                                                    bi[k - 1] = i
+                                                    bj[k - 1] = j
+                                                    for m in ti.static(range(k - 1, 0, -1)):
+                                                        if _better(
+                                                            bd[m], bi[m], bd[m - 1], bi[m - 1]
+                                                        ):
+                                                            td = bd[m]
+                                                            bd[m] = bd[m - 1]
+                                                            bd[m - 1] = td
+                                                            t_i = bi[m]
+                                                            bi[m] = bi[m - 1]
+                                                            bi[m - 1] = t_i
+                                                            t_j = bj[m]
+                                                            bj[m] = bj[m - 1]
+                                                            bj[m - 1] = t_j
+                count = 0
+                for m in ti.static(range(k)):
+                    if bi[m] >= 0:
+                        count += 1
+                        out_idx[q, m] = ti.cast(bi[m], ti.i64)
+                        out_dist2[q, m] = bd[m]
+                    else:  # 0, not inf: torch's sqrt is slow on inf (the caller fills them)
+                        out_idx[q, m] = -1
+                        out_dist2[q, m] = 0.0
+                out_count[q] = count
+                seed = bj
 
     return _radius_knn_fwd
 
@@ -228,7 +305,6 @@ def _occupied_kernel(dtype: torch.dtype):
     samples it would drop."""
     ensure_init()
     dt = _TI_DTYPES[dtype]
-
     _box_gap2, _cell_gap2 = _gap_funcs(dtype)
 
     @ti.func
@@ -237,37 +313,34 @@ def _occupied_kernel(dtype: torch.dtype):
         py: dt,
         pz: dt,
         points: ti.template(),
-        cell_lo: ti.template(),
-        cell_hi: ti.template(),
-        chunk_first: ti.template(),
-        chunk_offsets: ti.template(),
-        chunk_lo: ti.template(),
-        chunk_hi: ti.template(),
-        neighbor_mask: ti.template(),
+        ftab: ti.template(),
+        itab: ti.template(),
         stencil: ti.template(),
+        offsets: ti.template(),
+        geo: ti.template(),
         cell_size: dt,
         r2: dt,
-        mask: ti.i64,
     ) -> ti.i32:
+        o_chi = offsets[0]
+        o_klo = offsets[1]
+        o_khi = offsets[2]
+        o_co = offsets[3]
+        o_nm = offsets[4]
         fx = ti.floor(px / cell_size)
         fy = ti.floor(py / cell_size)
         fz = ti.floor(pz / cell_size)
         cx = ti.cast(fx, ti.i64)
         cy = ti.cast(fy, ti.i64)
         cz = ti.cast(fz, ti.i64)
-        # the query's offset inside its cell, for a memory-free bound on each stencil cell;
-        # tol covers the rounding of point-to-cell assignment
         ox = px - fx * cell_size
         oy = py - fy * cell_size
         oz = pz - fz * cell_size
         tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
-        # with the 27-cell stencil, only neighbours flagged as occupied are visited, by
-        # iterating over the set bits of the cell's mask (lowest = nearest offset first)
         n_st = stencil.shape[0]
         use_mask = n_st == 27
         nmask = 0
         if use_mask:
-            nmask = neighbor_mask[_hash(cx, cy, cz, mask)]
+            nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, geo), ti.i32)]
         found = 0
         s = -1
         while True:
@@ -287,38 +360,16 @@ def _occupied_kernel(dtype: torch.dtype):
             glb = _cell_gap2(sx, sy, sz, ox, oy, oz, cell_size, tol)
             c0 = 0
             c1 = 0
-            slot = ti.cast(0, ti.i64)
+            slot = 0
             if glb <= r2:
-                slot = _hash(cx + sx, cy + sy, cz + sz, mask)
-                c0 = chunk_first[slot]
-                c1 = chunk_first[slot + 1]
+                slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, geo), ti.i32)
+                c0 = itab[slot]
+                c1 = itab[slot + 1]
             if c1 > c0:
-                lb = _box_gap2(
-                    cell_lo[slot, 0],
-                    cell_lo[slot, 1],
-                    cell_lo[slot, 2],
-                    cell_hi[slot, 0],
-                    cell_hi[slot, 1],
-                    cell_hi[slot, 2],
-                    px,
-                    py,
-                    pz,
-                )
-                if lb <= r2:
+                if _box_gap2(ftab, 3 * slot, o_chi + 3 * slot, px, py, pz) <= r2:
                     for c in range(c0, c1):
-                        lbc = _box_gap2(
-                            chunk_lo[c, 0],
-                            chunk_lo[c, 1],
-                            chunk_lo[c, 2],
-                            chunk_hi[c, 0],
-                            chunk_hi[c, 1],
-                            chunk_hi[c, 2],
-                            px,
-                            py,
-                            pz,
-                        )
-                        if lbc <= r2:
-                            for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
+                        if _box_gap2(ftab, o_klo + 3 * c, o_khi + 3 * c, px, py, pz) <= r2:
+                            for j in range(itab[o_co + c], itab[o_co + c + 1]):
                                 dx = points[j, 0] - px
                                 dy = points[j, 1] - py
                                 dz = points[j, 2] - pz
@@ -335,36 +386,36 @@ def _occupied_kernel(dtype: torch.dtype):
     def _per_query(
         queries: ti.types.ndarray(dtype=dt, ndim=2),
         points: ti.types.ndarray(dtype=dt, ndim=2),
-        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        ftab: ti.types.ndarray(dtype=dt, ndim=1),
+        itab: ti.types.ndarray(dtype=ti.i32, ndim=1),
         stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        mask: ti.i64,
+        ox: ti.i64,
+        oy: ti.i64,
+        oz: ti.i64,
+        nx: ti.i64,
+        ny: ti.i64,
+        nz: ti.i64,
+        dense: ti.i64,
         cell_size: dt,
         r2: dt,
-        mask: ti.i64,
         out: ti.types.ndarray(dtype=ti.u8, ndim=1),
     ):
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
         for q in range(queries.shape[0]):
             found = _occupied(
                 queries[q, 0],
                 queries[q, 1],
                 queries[q, 2],
                 points,
-                cell_lo,
-                cell_hi,
-                chunk_first,
-                chunk_offsets,
-                chunk_lo,
-                chunk_hi,
-                neighbor_mask,
+                ftab,
+                itab,
                 stencil,
+                offsets,
+                geo,
                 cell_size,
                 r2,
-                mask,
             )
             out[q] = ti.cast(found, ti.u8)
 
@@ -372,20 +423,24 @@ def _occupied_kernel(dtype: torch.dtype):
     def _per_ray(
         samples: ti.types.ndarray(dtype=dt, ndim=3),
         points: ti.types.ndarray(dtype=dt, ndim=2),
-        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        ftab: ti.types.ndarray(dtype=dt, ndim=1),
+        itab: ti.types.ndarray(dtype=ti.i32, ndim=1),
         stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        mask: ti.i64,
+        ox: ti.i64,
+        oy: ti.i64,
+        oz: ti.i64,
+        nx: ti.i64,
+        ny: ti.i64,
+        nz: ti.i64,
+        dense: ti.i64,
         cell_size: dt,
         r2: dt,
-        mask: ti.i64,
         cap: ti.i32,
         out: ti.types.ndarray(dtype=ti.u8, ndim=2),
     ):
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
         for ray in range(samples.shape[0]):
             hits = 0
             for i in range(samples.shape[1]):
@@ -396,17 +451,13 @@ def _occupied_kernel(dtype: torch.dtype):
                         samples[ray, i, 1],
                         samples[ray, i, 2],
                         points,
-                        cell_lo,
-                        cell_hi,
-                        chunk_first,
-                        chunk_offsets,
-                        chunk_lo,
-                        chunk_hi,
-                        neighbor_mask,
+                        ftab,
+                        itab,
                         stencil,
+                        offsets,
+                        geo,
                         cell_size,
                         r2,
-                        mask,
                     )
                 hits += found
                 out[ray, i] = ti.cast(found, ti.u8)
@@ -414,50 +465,68 @@ def _occupied_kernel(dtype: torch.dtype):
     return _per_query, _per_ray
 
 
-def knn_query(queries, points, order, *grid_arrays, cell_size, radius, table_size, k):
-    """Run the k-nearest kernel; returns (idx, squared distances, counts)."""
+def knn_query(queries, tables, stencil, *, cell_size, radius, k):
+    """Run the k-nearest kernel; returns (idx int64, distances, counts): the squared distances
+    come back from the kernel with 0 for missing entries, and their square roots are taken in
+    torch (IEEE sqrt: the reference's bits; Taichi's differs in the last place)."""
     n = queries.shape[0]
     dev = queries.device
-    out_idx = torch.empty((n, k), dtype=torch.int32, device=dev)
+    out_idx = torch.empty((n, k), dtype=torch.int64, device=dev)
     out_dist2 = torch.empty((n, k), dtype=queries.dtype, device=dev)
     out_count = torch.empty((n,), dtype=torch.int64, device=dev)
     _knn_kernel(queries.dtype, k)(
         queries,
-        points,
-        order,
-        *grid_arrays,
+        *tables.arrays(),
+        stencil,
+        tables.offsets,
+        *tables.layout.scalars(),
         cell_size,
         radius * radius,
-        table_size - 1,
         out_idx,
         out_dist2,
         out_count,
     )
-    return out_idx.long(), out_dist2, out_count
+    dist = out_dist2.sqrt_().masked_fill_(out_idx < 0, math.inf)
+    return out_idx, dist, out_count
 
 
-def any_within(queries, points, *grid_arrays, cell_size, radius, table_size):
+def any_within(queries, tables, stencil, *, cell_size, radius):
     """``[n_queries]`` uint8 mask: 1 where some point lies within ``radius`` of the query."""
     out = torch.empty((queries.shape[0],), dtype=torch.uint8, device=queries.device)
     _occupied_kernel(queries.dtype)[0](
-        queries, points, *grid_arrays, cell_size, radius * radius, table_size - 1, out
+        queries,
+        *tables.arrays(),
+        stencil,
+        tables.offsets,
+        *tables.layout.scalars(),
+        cell_size,
+        radius * radius,
+        out,
     )
     return out
 
 
-def any_within_capped(samples, points, *grid_arrays, cell_size, radius, table_size, cap):
+def any_within_capped(samples, tables, stencil, *, cell_size, radius, cap):
     """``[n_rays, n]`` uint8 mask of the samples ``[n_rays, n, 3]`` that have a point within
     ``radius``, keeping only the first ``cap`` such samples of each ray (the rest 0)."""
     out = torch.empty(samples.shape[:2], dtype=torch.uint8, device=samples.device)
     _occupied_kernel(samples.dtype)[1](
-        samples, points, *grid_arrays, cell_size, radius * radius, table_size - 1, cap, out
+        samples,
+        *tables.arrays(),
+        stencil,
+        tables.offsets,
+        *tables.layout.scalars(),
+        cell_size,
+        radius * radius,
+        cap,
+        out,
     )
     return out
 
 
 @functools.cache
 def _build_kernels(dtype: torch.dtype):
-    """Kernels that build a HashGrid: cell keys, then the per-slot and per-chunk tables."""
+    """Kernels that build the tables: hash sizing, cell keys, then everything else."""
     ensure_init()
     dt = _TI_DTYPES[dtype]
 
@@ -487,9 +556,17 @@ def _build_kernels(dtype: torch.dtype):
         points: ti.types.ndarray(dtype=dt, ndim=2),
         cell_size: dt,
         mask: ti.i64,
+        ox: ti.i64,
+        oy: ti.i64,
+        oz: ti.i64,
+        nx: ti.i64,
+        ny: ti.i64,
+        nz: ti.i64,
+        dense: ti.i64,
         keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
     ):
         # key = slot * 512 + Morton code of the point's cell in an 8^3 sub-grid of its cell
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
         for i in range(points.shape[0]):
             c = _cell_of(points, i, cell_size)
             code = ti.cast(0, ti.i64)
@@ -498,43 +575,53 @@ def _build_kernels(dtype: torch.dtype):
                 sub = ti.min(ti.max(ti.cast(f * 8.0, ti.i64), 0), 7)
                 for bit in ti.static(range(3)):
                     code |= ((sub >> bit) & 1) << (3 * bit + a)
-            keys[i] = _hash(c[0], c[1], c[2], mask) * 512 + code
+            keys[i] = _slot(c[0], c[1], c[2], geo) * 512 + code
 
     @ti.kernel
-    def _scatter_sorted(
+    def _tables(
         points: ti.types.ndarray(dtype=dt, ndim=2),
         keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
         order: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cell_size: dt,
+        mask: ti.i64,
+        ox: ti.i64,
+        oy: ti.i64,
+        oz: ti.i64,
+        nx: ti.i64,
+        ny: ti.i64,
+        nz: ti.i64,
+        dense: ti.i64,
+        chunk_size: ti.i32,
         sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
-        sorted_slots: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        ftab: ti.types.ndarray(dtype=dt, ndim=1),
+        itab: ti.types.ndarray(dtype=ti.i32, ndim=1),
     ):
-        for j in range(order.shape[0]):
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
+        o_chi = offsets[0]
+        o_klo = offsets[1]
+        o_khi = offsets[2]
+        o_co = offsets[3]
+        o_nm = offsets[4]
+        o_ord = offsets[5]
+        n = order.shape[0]
+        n_slots = cell_start.shape[0]
+        n_chunks = offsets[4] - offsets[3] - 1
+        inf = ti.cast(ti.math.inf, dt)
+        for j in range(n):  # the points in slot order, and their original indices
             i = ti.cast(order[j], ti.i32)
             for a in ti.static(range(3)):
                 sorted_points[j, a] = points[i, a]
-            sorted_slots[j] = ti.cast(keys[i] >> 9, ti.i32)
-
-    @ti.kernel
-    def _chunk_tables(
-        sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
-        sorted_slots: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
-        cell_size: dt,
-        mask: ti.i64,
-        chunk_size: ti.i32,
-        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        neighbor_mask: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    ):
-        # "or" is order-independent, so the (rare: once per cell) atomics are deterministic
-        n = sorted_slots.shape[0]
+            itab[o_ord + j] = i
+        # chunk ranges and occupancy masks; "or" is order-independent, so the (rare: once per
+        # cell) atomics are deterministic
         for j in range(n):
-            slot = sorted_slots[j]
+            slot = ti.cast(keys[order[j]] >> 9, ti.i32)
             pos = j - cell_start[slot]
-            ch = chunk_first[slot] + pos // chunk_size
             if pos % chunk_size == 0:
-                chunk_offsets[ch] = j
+                itab[o_co + itab[slot] + pos // chunk_size] = j
             c = _cell_of(sorted_points, j, cell_size)
             first = pos == 0
             if not first:
@@ -543,44 +630,30 @@ def _build_kernels(dtype: torch.dtype):
             if first:
                 # the cell c - offset sees an occupied neighbour at stencil offset s
                 for s in range(27):
-                    q = _hash(
-                        c[0] - stencil[s, 0], c[1] - stencil[s, 1], c[2] - stencil[s, 2], mask
-                    )
-                    ti.atomic_or(neighbor_mask[q], 1 << s)
-        chunk_offsets[chunk_offsets.shape[0] - 1] = n
-
-    @ti.kernel
-    def _box_tables(
-        sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_first: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        chunk_offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
-        cell_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        cell_hi: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_lo: ti.types.ndarray(dtype=dt, ndim=2),
-        chunk_hi: ti.types.ndarray(dtype=dt, ndim=2),
-    ):
+                    q = _slot(c[0] - stencil[s, 0], c[1] - stencil[s, 1], c[2] - stencil[s, 2], geo)
+                    ti.atomic_or(itab[o_nm + ti.cast(q, ti.i32)], 1 << s)
+        itab[o_co + n_chunks] = n
         # bounding boxes by plain reductions (one thread per chunk, then per slot): no atomics
-        inf = ti.cast(ti.math.inf, dt)
-        for c in range(chunk_lo.shape[0]):
+        for c in range(n_chunks):
             for a in ti.static(range(3)):
                 lo = inf
                 hi = -inf
-                for j in range(chunk_offsets[c], chunk_offsets[c + 1]):
+                for j in range(itab[o_co + c], itab[o_co + c + 1]):
                     lo = ti.min(lo, sorted_points[j, a])
                     hi = ti.max(hi, sorted_points[j, a])
-                chunk_lo[c, a] = lo
-                chunk_hi[c, a] = hi
-        for s in range(cell_lo.shape[0]):
+                ftab[o_klo + 3 * c + a] = lo
+                ftab[o_khi + 3 * c + a] = hi
+        for s in range(n_slots):
             for a in ti.static(range(3)):
                 lo = inf
                 hi = -inf
-                for c in range(chunk_first[s], chunk_first[s + 1]):
-                    lo = ti.min(lo, chunk_lo[c, a])
-                    hi = ti.max(hi, chunk_hi[c, a])
-                cell_lo[s, a] = lo
-                cell_hi[s, a] = hi
+                for c in range(itab[s], itab[s + 1]):
+                    lo = ti.min(lo, ftab[o_klo + 3 * c + a])
+                    hi = ti.max(hi, ftab[o_khi + 3 * c + a])
+                ftab[3 * s + a] = lo
+                ftab[o_chi + 3 * s + a] = hi
 
-    return _mark_cells, _cell_keys, _scatter_sorted, _chunk_tables, _box_tables
+    return _mark_cells, _cell_keys, _tables
 
 
 def table_size_for(occupied: int) -> int:
@@ -589,56 +662,128 @@ def table_size_for(occupied: int) -> int:
     return 1 << max(4, (2 * occupied - 1).bit_length())
 
 
-def build_tables(points: torch.Tensor, cell_size: float, chunk_size: int, stencil27: torch.Tensor):
-    """Build the grid tables for ``points [n, 3]`` (n >= 1). Returns a dict of tensors."""
-    mark, keys_k, scatter, chunks, boxes = _build_kernels(points.dtype)
+def dense_limit(n_points: int) -> int:
+    """The most cells a dense layout may have for ``n_points`` points."""
+    return max(8 * n_points, 65_536)
+
+
+def choose_layout(points: torch.Tensor, cell_size: float, layout: str, mark_kernel=None) -> Layout:
+    """The dense layout over the padded bounding box when it is small enough (or ``layout``
+    says so), else a hash table sized by the occupied cells."""
+    n = points.shape[0]
+    npdt = _NP_DTYPES[points.dtype]
+    # cells of the extreme coordinates, with the kernels' arithmetic (floor of the quotient in
+    # the points' dtype): floor is monotonic, so these are the extreme cells
+    lo_p = points.amin(0).cpu().numpy().astype(npdt)
+    hi_p = points.amax(0).cpu().numpy().astype(npdt)
+    c = npdt(cell_size)
+    lo = np.floor(lo_p / c).astype(np.int64) - 1
+    hi = np.floor(hi_p / c).astype(np.int64) + 1
+    dims = hi - lo + 1
+    cells = int(np.prod(dims.astype(object)))
+    if layout == "dense" or (layout == "auto" and cells <= dense_limit(n)):
+        return Layout(True, tuple(int(v) for v in lo), tuple(int(v) for v in dims), cells)
+    wide = 1 << max(4, (2 * n - 1).bit_length())  # first hashing, to count occupied cells
+    flags = torch.zeros(wide, dtype=torch.uint8, device=points.device)
+    (mark_kernel or _build_kernels(points.dtype)[0])(points, cell_size, wide - 1, flags)
+    size = table_size_for(int(flags.sum()))
+    return Layout(False, (0, 0, 0), (0, 0, 0), size)
+
+
+@dataclass(frozen=True)
+class Tables:
+    """A built grid's packed tables (see the module docstring) and views into them.
+
+    ``ftab``: float, per slot (``table_size + 1`` with the sentinel) its box's low corners,
+    then its high corners, then per chunk the same. ``itab``: int32, ``chunk_first``
+    (``table_size + 2``), ``chunk_offsets`` (``n_chunks + 1``), ``neighbor_mask``
+    (``table_size + 1``), ``order`` (``n``). ``offsets``: where each part starts.
+    """
+
+    layout: Layout
+    sorted_points: torch.Tensor
+    ftab: torch.Tensor
+    itab: torch.Tensor
+    offsets: torch.Tensor
+    cell_start: torch.Tensor
+    cell_count: torch.Tensor
+    n_chunks: int
+
+    def arrays(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.sorted_points, self.ftab, self.itab
+
+    def views(self) -> dict[str, torch.Tensor]:
+        """The tables by name (views of the packed buffers)."""
+        s1 = self.layout.table_size + 1
+        o = [int(v) for v in self.offsets.tolist()]
+        f, i = self.ftab, self.itab
+        return {
+            "cell_lo": f[: 3 * s1].view(s1, 3),
+            "cell_hi": f[o[0] : o[0] + 3 * s1].view(s1, 3),
+            "chunk_lo": f[o[1] : o[1] + 3 * self.n_chunks].view(self.n_chunks, 3),
+            "chunk_hi": f[o[2] : o[2] + 3 * self.n_chunks].view(self.n_chunks, 3),
+            "chunk_first": i[: s1 + 1],
+            "chunk_offsets": i[o[3] : o[4]],
+            "neighbor_mask": i[o[4] : o[5]],
+            "order": i[o[5] :],
+        }
+
+
+def build_tables(
+    points: torch.Tensor,
+    cell_size: float,
+    chunk_size: int,
+    stencil27: torch.Tensor,
+    layout: str = "auto",
+) -> Tables:
+    """Build the grid tables for ``points [n, 3]`` (n >= 1)."""
+    mark, keys_k, tables_k = _build_kernels(points.dtype)
     n = points.shape[0]
     dev = points.device
-    wide = 1 << max(4, (2 * n - 1).bit_length())  # first hashing, to count occupied cells
-    flags = torch.zeros(wide, dtype=torch.uint8, device=dev)
-    mark(points, cell_size, wide - 1, flags)
-    table_size = table_size_for(int(flags.sum()))
+    lay = choose_layout(points, cell_size, layout, mark)
     keys = torch.empty(n, dtype=torch.int64, device=dev)
-    keys_k(points, cell_size, table_size - 1, keys)
+    keys_k(points, cell_size, *lay.scalars(), keys)
     order = torch.argsort(keys, stable=True)
-    sorted_points = torch.empty_like(points)
-    sorted_slots = torch.empty(n, dtype=torch.int32, device=dev)
-    scatter(points, keys, order, sorted_points, sorted_slots)
-    cell_count = torch.bincount(sorted_slots, minlength=table_size).to(torch.int32)
+    s1 = lay.table_size + 1  # with the sentinel
+    cell_count = torch.bincount(keys >> 9, minlength=s1).to(torch.int32)
     cell_start = (torch.cumsum(cell_count, 0, dtype=torch.int32) - cell_count).contiguous()
-    chunk_first = torch.zeros(table_size + 1, dtype=torch.int32, device=dev)
-    chunk_first[1:] = torch.cumsum((cell_count + chunk_size - 1) // chunk_size, 0)
-    n_chunks = int(chunk_first[-1])
-    cell_lo = torch.empty((table_size, 3), dtype=points.dtype, device=dev)
-    cell_hi = torch.empty((table_size, 3), dtype=points.dtype, device=dev)
-    chunk_lo = torch.empty((n_chunks, 3), dtype=points.dtype, device=dev)
-    chunk_hi = torch.empty((n_chunks, 3), dtype=points.dtype, device=dev)
-    chunk_offsets = torch.empty(n_chunks + 1, dtype=torch.int32, device=dev)
-    neighbor_mask = torch.zeros(table_size, dtype=torch.int32, device=dev)
-    chunks(
-        sorted_points,
-        sorted_slots,
+    chunks = (cell_count + chunk_size - 1) // chunk_size
+    n_chunks = int(chunks.sum())
+    o_co = s1 + 1
+    o_nm = o_co + n_chunks + 1
+    o_ord = o_nm + s1
+    itab = torch.empty(o_ord + n, dtype=torch.int32, device=dev)
+    itab[0] = 0
+    torch.cumsum(chunks, 0, dtype=torch.int32, out=itab[1 : s1 + 1])
+    itab[o_nm : o_nm + s1] = 0
+    o_chi = 3 * s1
+    o_klo = 6 * s1
+    o_khi = o_klo + 3 * n_chunks
+    ftab = torch.empty(o_khi + 3 * n_chunks, dtype=points.dtype, device=dev)
+    offsets = torch.tensor([o_chi, o_klo, o_khi, o_co, o_nm, o_ord], dtype=torch.int32)
+    offsets = offsets.to(dev)
+    sorted_points = torch.empty_like(points)
+    tables_k(
+        points,
+        keys,
+        order,
         cell_start,
-        chunk_first,
         stencil27,
+        offsets,
         cell_size,
-        table_size - 1,
+        *lay.scalars(),
         chunk_size,
-        chunk_offsets,
-        neighbor_mask,
+        sorted_points,
+        ftab,
+        itab,
     )
-    boxes(sorted_points, chunk_first, chunk_offsets, cell_lo, cell_hi, chunk_lo, chunk_hi)
-    return {
-        "sorted_points": sorted_points,
-        "order": order.to(torch.int32),
-        "cell_start": cell_start,
-        "cell_count": cell_count,
-        "cell_lo": cell_lo,
-        "cell_hi": cell_hi,
-        "chunk_first": chunk_first,
-        "chunk_offsets": chunk_offsets,
-        "chunk_lo": chunk_lo,
-        "chunk_hi": chunk_hi,
-        "neighbor_mask": neighbor_mask,
-        "table_size": table_size,
-    }
+    return Tables(
+        layout=lay,
+        sorted_points=sorted_points,
+        ftab=ftab,
+        itab=itab,
+        offsets=offsets,
+        cell_start=cell_start,
+        cell_count=cell_count,
+        n_chunks=n_chunks,
+    )

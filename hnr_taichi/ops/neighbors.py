@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 
@@ -22,27 +22,35 @@ _MAX_CELL_COORD = 2.0**40
 
 
 class HashGrid(NamedTuple):
-    """A spatial hash of a point cloud, built by :func:`build_hash_grid`.
+    """A neighbour grid of a point cloud, built by :func:`build_hash_grid`.
+
+    Cells of edge ``cell_size`` map to slots: in the *dense* layout every cell of the cloud's
+    bounding box (padded by one cell) has its own slot and a cell outside it maps to an empty
+    sentinel slot; in the *hash* layout (the fallback for sparse clouds in large boxes) cells
+    are hashed into a power-of-two table and may share a slot.
 
     Fields:
         points: ``[n_points, 3]`` the cloud, in its original order.
-        sorted_points: ``[n_points, 3]`` the cloud ordered by hash slot (contiguous per slot).
+        sorted_points: ``[n_points, 3]`` the cloud ordered by slot (contiguous per slot).
         order: ``[n_points]`` int32, original index of each sorted point.
-        cell_start: ``[table_size]`` int32, first sorted position of each slot.
-        cell_count: ``[table_size]`` int32, number of points in each slot.
-        cell_lo, cell_hi: ``[table_size, 3]`` bounding box of each slot's points (queries skip
-            slots whose box is farther than the radius or the current k-th distance).
-        chunk_first: ``[table_size + 1]`` int32, each slot's chunks are
+        cell_start: ``[table_size + 1]`` int32, first sorted position of each slot.
+        cell_count: ``[table_size + 1]`` int32, number of points in each slot.
+        cell_lo, cell_hi: ``[table_size + 1, 3]`` bounding box of each slot's points (queries
+            skip slots whose box is farther than the radius or the current k-th distance).
+        chunk_first: ``[table_size + 2]`` int32, each slot's chunks are
             ``chunk_first[s] .. chunk_first[s + 1] - 1``; a chunk is at most ``CHUNK``
             consecutive sorted points, Morton-ordered within the cell.
         chunk_offsets: ``[n_chunks + 1]`` int32, sorted-point range of each chunk.
         chunk_lo, chunk_hi: ``[n_chunks, 3]`` bounding box of each chunk (a second culling
             level inside a cell).
-        neighbor_mask: ``[table_size]`` int32; bit s of a slot is set when some cell hashing
-            to that slot has an occupied neighbour at offset ``stencil(1)[s]`` (a superset
-            under collisions, so skipping unset bits is exact). Used when radius <= cell_size.
+        neighbor_mask: ``[table_size + 1]`` int32; bit s of a slot is set when a cell mapping
+            to it has an occupied neighbour at offset ``stencil(1)[s]`` (exact in the dense
+            layout, a superset under hash collisions: skipping unset bits is exact either way).
+            Used when radius <= cell_size.
         cell_size: edge of a cubic cell, metres.
-        table_size: number of hash slots (a power of two).
+        table_size: number of real slots (the tables have one more, the empty sentinel).
+        layout: ``"dense"`` or ``"hash"``.
+        tables: the packed buffers the kernels read (the tables above are views of them).
     """
 
     points: torch.Tensor
@@ -59,10 +67,16 @@ class HashGrid(NamedTuple):
     neighbor_mask: torch.Tensor
     cell_size: float
     table_size: int
+    layout: str
+    tables: Any
 
     @property
     def n_points(self) -> int:
         return int(self.points.shape[0])
+
+    def slots(self, cells: torch.Tensor) -> torch.Tensor:
+        """The slots ``[n]`` (int64) of integer cells ``[n, 3]`` (int64), as queries find them."""
+        return self.tables.layout.slots(cells)
 
 
 class Neighbors(NamedTuple):
@@ -80,21 +94,29 @@ class Neighbors(NamedTuple):
     counts: torch.Tensor
 
 
-def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
-    """Build a spatial hash of ``points [n_points, 3]`` with cubic cells of ``cell_size``.
+LAYOUTS = ("auto", "dense", "hash")
+MAX_DENSE_CELLS = 1 << 27  # a forced dense layout's table limit (about 2 GB of tables)
 
-    Points are bucketed by integer cell, the cells hashed into a power-of-two table, and a
-    counting sort (per-slot counts, exclusive prefix sum, stable key order) makes each slot's
-    points contiguous. The result is deterministic: same input, same grid, any thread count.
-    Queries are exact for any radius; a cell size near the query radius is fastest.
+
+def build_hash_grid(points: torch.Tensor, cell_size: float, layout: str = "auto") -> HashGrid:
+    """Build a neighbour grid of ``points [n_points, 3]`` with cubic cells of ``cell_size``.
+
+    Points are bucketed by integer cell and the cells mapped to slots (``layout``: ``"dense"``,
+    one slot per cell of the padded bounding box; ``"hash"``, a power-of-two hash table;
+    ``"auto"``, dense when the box has at most ``max(8 n_points, 65,536)`` cells); a counting
+    sort (per-slot counts, exclusive prefix sum, stable key order) makes each slot's points
+    contiguous. The result is deterministic: same input, same grid, any thread count. Queries
+    are exact for any radius and either layout; a cell size near the query radius is fastest.
 
     Example:
         >>> grid = build_hash_grid(torch.rand(1000, 3), cell_size=0.1)
     """
-    from ..kernels.neighbors import build_tables
+    from ..kernels.neighbors import build_tables, choose_layout
 
     _checks.tensor("points", points, ndim=2, last=3, shape_doc="[n_points, 3]")
     cell = _checks.positive_float("cell_size", cell_size)
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
     pts = points.detach().contiguous()
     n = pts.shape[0]
     if cell >= _max_squarable(pts.dtype):
@@ -111,31 +133,62 @@ def build_hash_grid(points: torch.Tensor, cell_size: float) -> HashGrid:
                 f"{pts.dtype} (|coordinate| must be < {limit:.3g}: cell indices below 2**40, "
                 f"squared distances finite)"
             )
-    if n == 0:
-        return _empty_grid(pts, cell)
-    t = build_tables(pts, cell, CHUNK, _stencil_cpu(1).to(pts.device))
-    return HashGrid(points=pts, cell_size=cell, **t)
+    stencil27 = _stencil_cpu(1).to(pts.device)
+    if n == 0:  # the tables of one point at the origin, then emptied
+        one = torch.zeros((1, 3), dtype=pts.dtype, device=pts.device)
+        return _empty_grid(pts, cell, build_tables(one, cell, CHUNK, stencil27, "dense"))
+    if layout == "dense":
+        cells = choose_layout(pts, cell, "dense").table_size
+        if cells > MAX_DENSE_CELLS:
+            raise ValueError(
+                f"layout: 'dense' needs {cells} cells for these points at cell_size {cell} "
+                f"(at most {MAX_DENSE_CELLS}); use 'auto' or 'hash'"
+            )
+    t = build_tables(pts, cell, CHUNK, stencil27, layout)
+    v = t.views()
+    return HashGrid(
+        points=pts,
+        sorted_points=t.sorted_points,
+        order=v["order"],
+        cell_start=t.cell_start,
+        cell_count=t.cell_count,
+        cell_lo=v["cell_lo"],
+        cell_hi=v["cell_hi"],
+        chunk_first=v["chunk_first"],
+        chunk_offsets=v["chunk_offsets"],
+        chunk_lo=v["chunk_lo"],
+        chunk_hi=v["chunk_hi"],
+        neighbor_mask=v["neighbor_mask"],
+        cell_size=cell,
+        table_size=t.layout.table_size,
+        layout="dense" if t.layout.dense else "hash",
+        tables=t,
+    )
 
 
-def _empty_grid(pts: torch.Tensor, cell: float) -> HashGrid:
-    table_size = 16
-    dev = pts.device
-    i32 = torch.int32
+def _empty_grid(pts: torch.Tensor, cell: float, t: Any) -> HashGrid:
+    """A grid of no points: every slot empty (the tables of one point, with its entries
+    removed), so queries find nothing without a special case."""
+    t.itab[: t.layout.table_size + 2] = 0  # chunk_first: no chunks anywhere
+    t.itab[t.offsets[4] : t.offsets[5]] = 0  # neighbour masks: nothing occupied
+    v = t.views()
     return HashGrid(
         points=pts,
         sorted_points=pts,
-        order=torch.zeros(0, dtype=i32, device=dev),
-        cell_start=torch.zeros(table_size, dtype=i32, device=dev),
-        cell_count=torch.zeros(table_size, dtype=i32, device=dev),
-        cell_lo=torch.full((table_size, 3), math.inf, dtype=pts.dtype, device=dev),
-        cell_hi=torch.full((table_size, 3), -math.inf, dtype=pts.dtype, device=dev),
-        chunk_first=torch.zeros(table_size + 1, dtype=i32, device=dev),
-        chunk_offsets=torch.zeros(1, dtype=i32, device=dev),
-        chunk_lo=torch.zeros((0, 3), dtype=pts.dtype, device=dev),
-        chunk_hi=torch.zeros((0, 3), dtype=pts.dtype, device=dev),
-        neighbor_mask=torch.zeros(table_size, dtype=i32, device=dev),
+        order=v["order"][:0],
+        cell_start=torch.zeros_like(t.cell_start),
+        cell_count=torch.zeros_like(t.cell_count),
+        cell_lo=v["cell_lo"],
+        cell_hi=v["cell_hi"],
+        chunk_first=v["chunk_first"],
+        chunk_offsets=v["chunk_offsets"][:1] * 0,
+        chunk_lo=v["chunk_lo"][:0],
+        chunk_hi=v["chunk_hi"][:0],
+        neighbor_mask=v["neighbor_mask"],
         cell_size=cell,
-        table_size=table_size,
+        table_size=t.layout.table_size,
+        layout="dense",
+        tables=t,
     )
 
 
@@ -246,34 +299,8 @@ def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> 
             dist=torch.full((n, kk), math.inf, dtype=q.dtype, device=q.device),
             counts=torch.zeros((n,), dtype=torch.int64, device=q.device),
         )
-    points, *tables = _occupancy_arrays(g, r)
-    idx, dist2, counts = knn_query(
-        q,
-        points,
-        g.order,
-        *tables,
-        cell_size=g.cell_size,
-        radius=r,
-        table_size=g.table_size,
-        k=kk,
-    )
-    # sqrt in torch, as the reference does, so distances match it bit for bit
-    return Neighbors(idx=idx, dist=dist2.sqrt_(), counts=counts)
-
-
-def _occupancy_arrays(g: HashGrid, r: float) -> tuple:
-    """The grid's arrays as the query kernels take them: sorted points, then the tables."""
-    return (
-        g.sorted_points,
-        g.cell_lo,
-        g.cell_hi,
-        g.chunk_first,
-        g.chunk_offsets,
-        g.chunk_lo,
-        g.chunk_hi,
-        g.neighbor_mask,
-        stencil(g, r),
-    )
+    idx, dist, counts = knn_query(q, g.tables, stencil(g, r), cell_size=g.cell_size, radius=r, k=kk)
+    return Neighbors(idx=idx, dist=dist, counts=counts)
 
 
 def any_within(grid: HashGrid, queries: torch.Tensor, radius: float) -> torch.Tensor:
@@ -285,9 +312,7 @@ def any_within(grid: HashGrid, queries: torch.Tensor, radius: float) -> torch.Te
     q = _check_queries("queries", queries, g)
     if q.shape[0] == 0 or g.n_points == 0:
         return torch.zeros((q.shape[0],), dtype=torch.bool, device=q.device)
-    out = _any_within(
-        q, *_occupancy_arrays(g, r), cell_size=g.cell_size, radius=r, table_size=g.table_size
-    )
+    out = _any_within(q, g.tables, stencil(g, r), cell_size=g.cell_size, radius=r)
     return out.bool()
 
 
@@ -306,11 +331,6 @@ def first_within(grid: HashGrid, samples: torch.Tensor, radius: float, cap: int)
     if q.shape[0] * q.shape[1] == 0 or g.n_points == 0:
         return torch.zeros(q.shape[:2], dtype=torch.bool, device=q.device)
     out = any_within_capped(
-        q.contiguous(),
-        *_occupancy_arrays(g, r),
-        cell_size=g.cell_size,
-        radius=r,
-        table_size=g.table_size,
-        cap=cap,
+        q.contiguous(), g.tables, stencil(g, r), cell_size=g.cell_size, radius=r, cap=cap
     )
     return out.bool()
