@@ -91,9 +91,13 @@ def composite(
             if x is not None:
                 _checks.same_dtype(name, x, "sigmas", sig)
         n_r, n_s = shape
-        offsets = torch.arange(n_r + 1, dtype=torch.int32, device=sig.device) * n_s
         out = composite_packed(
-            sig.reshape(-1), val.reshape(n_r * n_s, val.shape[2]), dl.reshape(-1), tt, offsets
+            sig.reshape(-1),
+            val.reshape(n_r * n_s, val.shape[2]),
+            dl.reshape(-1),
+            tt,
+            n_r,
+            samples_per_ray=n_s,
         )
         vals, w, trans, opacity, depth = out
         return Composite(
@@ -131,20 +135,6 @@ def composite(
         if tt.shape[0] != n:
             raise ValueError(f"t: expected shape [n_samples] = [{n}], got {tuple(tt.shape)}")
         _checks.same_dtype("t", tt, "sigmas", sig)
-    ri = ri.detach().to(torch.int64).contiguous()
-    # ray ranges by binary search; the kernel then checks that every sample of ray r has
-    # index r, which with these end checks proves the order is packed and in range
-    offsets = torch.searchsorted(ri, torch.arange(n_r + 1, device=ri.device)).to(torch.int32)
-    if n > 0 and (
-        int(offsets[0]) != 0
-        or int(offsets[-1]) != n
-        or (n_r > 0 and not bool((offsets[1:] >= offsets[:-1]).all()))
-    ):
-        lo, hi = (int(v) for v in torch.aminmax(ri))
-        if lo < 0 or hi >= n_r:
-            raise ValueError(
-                f"ray_indices: expected values in [0, n_rays = {n_r}), got range [{lo}, {hi}]"
-            )
-        raise ValueError("ray_indices: expected a non-decreasing (packed) order")
-    vals, w, trans, opacity, depth = composite_packed(sig, val, dl, tt, offsets, ri)
+    # the kernel finds each ray's range and checks the order and range of the indices
+    vals, w, trans, opacity, depth = composite_packed(sig, val, dl, tt, n_r, ray_indices=ri)
     return Composite(vals, w, trans, opacity, depth if t is not None else None)
