@@ -309,52 +309,129 @@ def bench_knn(
     )
 
 
+def composite_bytes(
+    n: int, n_rays: int, c: int, elem: int, index_elem: int, grads: tuple[str, ...]
+) -> dict[str, int]:
+    """Bytes that compositing forward + backward must read and write at least: every input
+    and output once (the backward re-reads what it needs), no scratch traffic. ``grads``
+    names the per-ray outputs that get upstream gradients (here values and depth)."""
+    per_ray = len(grads) + (c - 1 if "values" in grads else 0)
+    fwd = n * (3 * elem + c * elem + index_elem) + n * 2 * elem + n_rays * (c + 2) * elem
+    # backward: values (if values get a gradient), deltas, t, weights, transmittance in;
+    # d_sigma, d_values out; the upstream per-ray gradients in
+    bwd = n * (4 * elem + c * elem) + n * (1 + c) * elem + n_rays * per_ray * elem
+    return {"forward": fwd, "backward": bwd, "total": fwd + bwd}
+
+
 def bench_composite(b: Bench, n_rays: int, n_samples: int, c: int) -> None:
     import hnr_taichi as ht
     from hnr_taichi import reference
 
-    g = torch.Generator().manual_seed(0)
-    n = n_rays * n_samples
-    sizes = {"n_rays": n_rays, "n_samples": n, "c": c}
-    ri = torch.arange(n_rays).repeat_interleave(n_samples)
-    sig = (torch.rand(n, generator=g) * 2).requires_grad_()
-    val = torch.rand(n, c, generator=g).requires_grad_()
-    delta = torch.full((n,), 10.0 / n_samples)
-    t = torch.arange(n_samples, dtype=torch.float32).repeat(n_rays) * (10.0 / n_samples)
-    up = torch.rand(n_rays, c, generator=g)
+    def inputs(n_rays: int, n_samples: int, seed: int):
+        g = torch.Generator().manual_seed(seed)
+        n = n_rays * n_samples
+        ri = torch.arange(n_rays).repeat_interleave(n_samples)
+        sig = (torch.rand(n, generator=g) * 2).requires_grad_()
+        val = torch.rand(n, c, generator=g).requires_grad_()
+        delta = torch.full((n,), 10.0 / n_samples)
+        t = torch.arange(n_samples, dtype=torch.float32).repeat(n_rays) * (10.0 / n_samples)
+        up = torch.rand(n_rays, c, generator=g)
+        return sig, val, delta, ri, n_rays, t, up
 
-    def fwd(fn):
+    def fwd(fn, x):
+        sig, val, delta, ri, n_r, t, _ = x
         with torch.no_grad():
-            return fn(sig, val, delta, ri, n_rays, t=t)
+            return fn(sig, val, delta, ri, n_r, t=t)
 
-    def fwd_bwd(fn):
-        out = fn(sig, val, delta, ri, n_rays, t=t)
+    def fwd_bwd(fn, x):
+        sig, val, delta, ri, n_r, t, up = x
+        out = fn(sig, val, delta, ri, n_r, t=t)
         torch.autograd.grad((out.values * up).sum() + out.depth.sum(), (sig, val))
 
-    a = fwd(ht.composite).values
-    r = fwd(reference.composite).values
+    x = inputs(n_rays, n_samples, 0)
+    n = n_rays * n_samples
+    sizes = {"n_rays": n_rays, "n_samples": n, "c": c}
+    workload = f"packed {n // 2**20}M" if n >= 2**20 else f"packed {n // 2**10}k"
+    a = fwd(ht.composite, x).values
+    r = fwd(reference.composite, x).values
     err = float((a - r).abs().max())
     rows = {}
     for label, fn in (("taichi", ht.composite), ("torch reference", reference.composite)):
         rows[(label, "fwd")] = b.add(
             "composite",
-            "packed 1M",
+            workload,
             f"{label} forward",
             sizes,
-            _time(lambda fn=fn: fwd(fn), b.repeats),
+            _time(lambda fn=fn: fwd(fn, x), b.repeats),
             max_abs_diff=err,
         )
         rows[(label, "fb")] = b.add(
             "composite",
-            "packed 1M",
+            workload,
             f"{label} forward+backward",
             sizes,
-            _time(lambda fn=fn: fwd_bwd(fn), b.repeats),
+            _time(lambda fn=fn: fwd_bwd(fn, x), b.repeats),
         )
     for key in ("fwd", "fb"):
         rows[("torch reference", key)]["speedup_taichi"] = (
             rows[("torch reference", key)]["median_ms"] / rows[("taichi", key)]["median_ms"]
         )
+    # launch overhead: the same calls on 2 rays of 4 samples
+    tiny = inputs(2, 4, 1)
+    tiny_sizes = {"n_rays": 2, "n_samples": 8, "c": c}
+    launch = {}
+    for key, label, fn in (("fwd", "forward", fwd), ("fb", "forward+backward", fwd_bwd)):
+        launch[key] = b.add(
+            "composite",
+            "packed 8 (launch overhead)",
+            f"taichi {label}",
+            tiny_sizes,
+            _time(lambda fn=fn: fn(ht.composite, tiny), max(b.repeats, 25)),
+        )
+    # bytes-moved floor: the bytes forward + backward must move over the bandwidth of a
+    # torch copy of a large tensor (bytes read + written), measured in this run
+    src = torch.rand(32 * 2**20)
+    dst = torch.empty_like(src)
+    copy_bytes = 2 * src.numel() * src.element_size()
+    tcopy = _time(lambda: dst.copy_(src), b.repeats)
+    gbs = copy_bytes / (tcopy["median_ms"] * 1e-3) / 1e9
+    b.add(
+        "composite",
+        "memory bandwidth",
+        f"torch copy of a {copy_bytes // 2**21} MiB tensor (bytes read + written)",
+        {"bytes": copy_bytes},
+        tcopy,
+        bandwidth_gbs=gbs,
+    )
+    moved = composite_bytes(n, n_rays, c, 4, x[3].element_size(), ("values", "depth"))
+    scale = moved["total"] / copy_bytes
+    floor = b.add(
+        "composite",
+        workload,
+        f"bytes-moved floor of forward+backward ({moved['total'] / 1e6:.1f} MB)",
+        {**sizes, "bytes": moved["total"]},
+        {k: v * scale if k.endswith("_ms") else v for k, v in tcopy.items()},
+        bandwidth_gbs=gbs,
+        bytes_forward=moved["forward"],
+        bytes_backward=moved["backward"],
+    )
+    fb = rows[("taichi", "fb")]
+    floor["speedup_taichi"] = floor["median_ms"] / fb["median_ms"]
+    fb.update(
+        floor_ms=floor["median_ms"],
+        over_floor=fb["median_ms"] / floor["median_ms"],
+        launch_overhead_ms=launch["fb"]["median_ms"],
+    )
+    rows[("taichi", "fwd")]["launch_overhead_ms"] = launch["fwd"]["median_ms"]
+    print(
+        f"composite: forward+backward {fb['median_ms']:.2f} ms = "
+        f"{fb['over_floor']:.2f}x its bytes-moved floor ({moved['total'] / 1e6:.1f} MB at "
+        f"{gbs:.1f} GB/s = {floor['median_ms']:.2f} ms); launch overhead (2 x 4 samples) "
+        f"forward {launch['fwd']['median_ms']:.2f} ms, forward+backward "
+        f"{launch['fb']['median_ms']:.2f} ms; torch reference / taichi "
+        f"{rows[('torch reference', 'fb')]['speedup_taichi']:.2f}x",
+        flush=True,
+    )
 
 
 def bench_sparse(b: Bench, pts: torch.Tensor, mlp_dtype: torch.dtype) -> None:
