@@ -7,9 +7,11 @@ from .ops import (
     Neighbors,
     RaySamples,
     any_within,
+    build_batched_grid,
     build_hash_grid,
     composite,
     radius_knn,
+    radius_knn_batched,
     sample_rays,
 )
 from .runtime import init
@@ -24,11 +26,13 @@ __all__ = [
     "RaySamples",
     "__version__",
     "any_within",
+    "build_batched_grid",
     "build_hash_grid",
     "composite",
     "init",
     "load_checkpoint",
     "radius_knn",
+    "radius_knn_batched",
     "sample_rays",
     "save_checkpoint",
 ]

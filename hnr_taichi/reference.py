@@ -137,3 +137,26 @@ def composite(
     if t is not None:
         depth = torch.zeros((n_rays,), dtype=w.dtype).index_add(0, ri, w * t)
     return Composite(vals, w, trans, opacity, depth)
+
+
+def radius_knn_batched(
+    points: torch.Tensor,
+    queries: torch.Tensor,
+    k: int,
+    radius: float,
+    points_lengths: torch.Tensor | None = None,
+    queries_lengths: torch.Tensor | None = None,
+) -> Neighbors:
+    """Twin of :func:`hnr_taichi.radius_knn_batched`: :func:`radius_knn` per cloud of
+    ``points [batch, max_points, 3]`` for ``queries [batch, max_queries, 3]``, padding rows
+    -1 / inf / 0."""
+    n_b, n_q = queries.shape[0], queries.shape[1]
+    idx = torch.full((n_b, n_q, k), -1, dtype=torch.int64)
+    dist = torch.full((n_b, n_q, k), math.inf, dtype=queries.dtype)
+    counts = torch.zeros((n_b, n_q), dtype=torch.int64)
+    for b in range(n_b):
+        n_p = points.shape[1] if points_lengths is None else int(points_lengths[b])
+        m = n_q if queries_lengths is None else int(queries_lengths[b])
+        nb = radius_knn(points[b, :n_p], queries[b, :m], k, radius)
+        idx[b, :m], dist[b, :m], counts[b, :m] = nb.idx, nb.dist, nb.counts
+    return Neighbors(idx, dist, counts)

@@ -230,3 +230,43 @@ def test_any_within_matches_counts(indoor):
     nb = reference.radius_knn(pts, queries, 1, 1.0)
     assert torch.equal(hit, nb.counts > 0)
     assert math.isclose(float(hit.float().mean()), float((nb.counts > 0).float().mean()))
+
+
+@pytest.mark.parametrize("layout", ["dense", "hash"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_batched_matches_one_grid_per_cloud(layout, dtype):
+    """One build and one launch over ragged clouds equal per-cloud calls: each query sees its
+    own cloud only, although the clouds overlap in space (a house per environment)."""
+    g = torch.Generator().manual_seed(5)
+    n_b, n_p, n_q = 4, 700, 300
+    pts = (torch.rand(n_b, n_p, 3, generator=g, dtype=torch.float64) * 3).to(dtype)
+    q = (torch.rand(n_b, n_q, 3, generator=g, dtype=torch.float64) * 3.4 - 0.2).to(dtype)
+    plen = torch.tensor([700, 0, 31, 402])
+    qlen = torch.tensor([300, 17, 0, 299])
+    grid = ht.build_batched_grid(pts, 0.25, plen, layout=layout)
+    assert grid.layout == layout and grid.lengths.tolist() == plen.tolist()
+    nb = ht.radius_knn_batched(grid, q, 6, 0.3, qlen)
+    assert nb.idx.shape == (n_b, n_q, 6) and nb.counts.shape == (n_b, n_q)
+    _assert_same(nb, reference.radius_knn_batched(pts, q, 6, 0.3, plen, qlen))
+    for b in (0, 3):  # and the single-cloud op on each cloud
+        one = ht.radius_knn(ht.build_hash_grid(pts[b, : plen[b]], 0.25), q[b, : qlen[b]], 6, 0.3)
+        assert torch.equal(nb.idx[b, : qlen[b]], one.idx)
+    assert (nb.counts[0] > 0).sum() > 100 and (nb.counts[1] == 0).all()
+    # radius larger than a cell: the stencil's cells stay inside the query's own cloud
+    wide = ht.radius_knn_batched(grid, q, 5, 0.6, qlen)
+    _assert_same(wide, reference.radius_knn_batched(pts, q, 5, 0.6, plen, qlen))
+
+
+def test_batched_errors():
+    pts = torch.rand(2, 10, 3)
+    grid = ht.build_batched_grid(pts, 0.5)
+    with pytest.raises(ValueError, match="lengths: expected values in"):
+        ht.build_batched_grid(pts, 0.5, torch.tensor([3, 11]))
+    with pytest.raises(ValueError, match="lengths: expected shape"):
+        ht.build_batched_grid(pts, 0.5, torch.tensor([3]))
+    with pytest.raises(ValueError, match="queries: expected 2 clouds"):
+        ht.radius_knn_batched(grid, torch.rand(3, 4, 3), 2, 0.5)
+    with pytest.raises(ValueError, match="radius_knn_batched"):
+        ht.radius_knn(grid, torch.rand(4, 3), 2, 0.5)
+    with pytest.raises(ValueError, match="batched grid"):
+        ht.radius_knn_batched(ht.build_hash_grid(pts[0], 0.5), torch.rand(1, 4, 3), 2, 0.5)

@@ -30,6 +30,7 @@ from ._runtime import ensure_init
 P1 = 73856093
 P2 = 19349663
 P3 = 83492791
+P4 = 50331653  # the batch's term (0 for an unbatched grid, whose hash is the three-term one)
 
 TILE = 64  # queries walked in order by one thread: each starts from its predecessor's result
 
@@ -45,28 +46,33 @@ def hash_cells(cells: torch.Tensor, table_size: int) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class Layout:
-    """Where cells go: ``dense`` with the padded box's first cell ``origin`` and its ``dims``,
-    or hashed into ``table_size`` (a power of two) slots. ``table_size`` counts the real slots;
-    the tables have one more, the empty sentinel."""
+    """Where cells go: ``dense`` with the padded box's first cell ``origin`` and its ``dims``
+    (one such box per batch, batch b's at slots ``b * prod(dims) ..``), or hashed into
+    ``table_size`` (a power of two) slots. ``table_size`` counts the real slots; the tables
+    have one more, the empty sentinel."""
 
     dense: bool
     origin: tuple[int, int, int]
     dims: tuple[int, int, int]
     table_size: int
+    batches: int = 1
 
     def scalars(self) -> tuple[int, ...]:
-        """The kernels' geometry arguments: hash mask, origin, dims, dense flag."""
+        """The kernels' geometry arguments: hash mask, origin, dims, dense flag, batches."""
         mask = 0 if self.dense else self.table_size - 1
-        return (mask, *self.origin, *self.dims, int(self.dense))
+        return (mask, *self.origin, *self.dims, int(self.dense), self.batches)
 
-    def slots(self, cells: torch.Tensor) -> torch.Tensor:
-        """Slots ``[n]`` (int64) of integer cells ``[n, 3]``, as the kernels compute them."""
+    def slots(self, cells: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
+        """Slots ``[n]`` (int64) of integer cells ``[n, 3]`` (of batch ``batch [n]``, default
+        0), as the kernels compute them."""
+        b = torch.zeros_like(cells[:, 0]) if batch is None else batch.to(torch.int64)
         if not self.dense:
-            return hash_cells(cells, self.table_size)
+            return hash_cells(cells, self.table_size) ^ ((b * P4) & (self.table_size - 1))
         local = cells - torch.tensor(self.origin, dtype=torch.int64, device=cells.device)
         dims = torch.tensor(self.dims, dtype=torch.int64, device=cells.device)
         inside = ((local >= 0) & (local < dims)).all(1)
         flat = (local[:, 0] * dims[1] + local[:, 1]) * dims[2] + local[:, 2]
+        flat = flat + b * int(dims.prod())
         return torch.where(inside, flat, torch.full_like(flat, self.table_size))
 
 
@@ -76,18 +82,20 @@ def _hash(ix: ti.i64, iy: ti.i64, iz: ti.i64, mask: ti.i64) -> ti.i64:
 
 
 @ti.func
-def _slot(ix: ti.i64, iy: ti.i64, iz: ti.i64, geo: ti.template()) -> ti.i64:
-    """The slot of cell (ix, iy, iz); ``geo`` = (mask, ox, oy, oz, nx, ny, nz, dense)."""
+def _slot(ix: ti.i64, iy: ti.i64, iz: ti.i64, b: ti.i64, geo: ti.template()) -> ti.i64:
+    """The slot of cell (ix, iy, iz) of batch b; ``geo`` = (mask, ox, oy, oz, nx, ny, nz,
+    dense, batches)."""
     s = ti.cast(0, ti.i64)
     if geo[7] != 0:
         lx = ix - geo[1]
         ly = iy - geo[2]
         lz = iz - geo[3]
-        s = geo[4] * geo[5] * geo[6]  # the empty sentinel
+        box = geo[4] * geo[5] * geo[6]
+        s = box * geo[8]  # the empty sentinel
         if lx >= 0 and lx < geo[4] and ly >= 0 and ly < geo[5] and lz >= 0 and lz < geo[6]:
-            s = (lx * geo[5] + ly) * geo[6] + lz
+            s = b * box + (lx * geo[5] + ly) * geo[6] + lz
     else:
-        s = _hash(ix, iy, iz, geo[0])
+        s = _hash(ix, iy, iz, geo[0]) ^ ((b * P4) & geo[0])
     return s
 
 
@@ -153,6 +161,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
         itab: ti.types.ndarray(dtype=ti.i32, ndim=1),
         stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
         offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        qbatch: ti.types.ndarray(dtype=ti.i32, ndim=1),
         mask: ti.i64,
         ox: ti.i64,
         oy: ti.i64,
@@ -161,13 +170,15 @@ def _knn_kernel(dtype: torch.dtype, k: int):
         ny: ti.i64,
         nz: ti.i64,
         dense: ti.i64,
+        batches: ti.i64,
+        batched: ti.i32,
         cell_size: dt,
         r2: dt,
         out_idx: ti.types.ndarray(dtype=ti.i64, ndim=2),
         out_dist2: ti.types.ndarray(dtype=dt, ndim=2),
         out_count: ti.types.ndarray(dtype=ti.i64, ndim=1),
     ):
-        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense, batches], dt=ti.i64)
         inf = ti.cast(ti.math.inf, dt)
         # offsets into the packed tables (see build_tables)
         o_chi = offsets[0]
@@ -176,15 +187,24 @@ def _knn_kernel(dtype: torch.dtype, k: int):
         o_co = offsets[3]
         o_nm = offsets[4]
         o_ord = offsets[5]
+        o_ps = offsets[6]
+        o_pb = offsets[7]
         n = queries.shape[0]
         n_st = stencil.shape[0]
         use_mask = n_st == 27
         for tile in range((n + TILE - 1) // TILE):
             seed = ti.Vector([-1] * k, dt=ti.i32)  # sorted positions of the previous result
+            prev_b = 0
             for q in range(tile * TILE, ti.min(tile * TILE + TILE, n)):
                 px = queries[q, 0]
                 py = queries[q, 1]
                 pz = queries[q, 2]
+                b = 0  # the query's batch: its cloud's cells and points only
+                if batched != 0:
+                    b = qbatch[q]
+                if b != prev_b:  # another cloud's points bound nothing
+                    seed = ti.Vector([-1] * k, dt=ti.i32)
+                    prev_b = b
                 # the search bound: the radius, or the farthest of the k seeds if closer
                 bound = r2
                 far = ti.cast(0.0, dt)
@@ -216,7 +236,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
                 # iterating over the set bits of the cell's mask (lowest = nearest offset first)
                 nmask = 0
                 if use_mask:
-                    nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, geo), ti.i32)]
+                    nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, b, geo), ti.i32)]
                 bd = ti.Vector([inf] * k, dt=dt)
                 bi = ti.Vector([-1] * k, dt=ti.i32)
                 bj = ti.Vector([-1] * k, dt=ti.i32)
@@ -241,7 +261,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
                     c1 = 0
                     slot = 0
                     if glb <= lim:
-                        slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, geo), ti.i32)
+                        slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, b, geo), ti.i32)
                         c0 = itab[slot]
                         c1 = itab[slot + 1]
                     if c1 > c0:
@@ -255,6 +275,9 @@ def _knn_kernel(dtype: torch.dtype, k: int):
                                         dy = points[j, 1] - py
                                         dz = points[j, 2] - pz
                                         d = dx * dx + dy * dy + dz * dz
+                                        if batched != 0 and dense == 0:
+                                            if itab[o_pb + j] != b:  # a colliding cloud
+                                                d = inf
                                         if d <= bound:
                                             i = itab[o_ord + j]
                                             if _better(d, i, bd[k - 1], bi[k - 1]):
@@ -282,10 +305,13 @@ def _knn_kernel(dtype: torch.dtype, k: int):
                                                             bj[m] = bj[m - 1]
                                                             bj[m - 1] = t_j
                 count = 0
+                base = 0  # indices into the query's own cloud
+                if batched != 0:
+                    base = itab[o_ps + b]
                 for m in ti.static(range(k)):
                     if bi[m] >= 0:
                         count += 1
-                        out_idx[q, m] = ti.cast(bi[m], ti.i64)
+                        out_idx[q, m] = ti.cast(bi[m] - base, ti.i64)
                         out_dist2[q, m] = bd[m]
                     else:  # 0, not inf: torch's sqrt is slow on inf (the caller fills them)
                         out_idx[q, m] = -1
@@ -340,7 +366,7 @@ def _occupied_kernel(dtype: torch.dtype):
         use_mask = n_st == 27
         nmask = 0
         if use_mask:
-            nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, geo), ti.i32)]
+            nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, 0, geo), ti.i32)]
         found = 0
         s = -1
         while True:
@@ -362,7 +388,7 @@ def _occupied_kernel(dtype: torch.dtype):
             c1 = 0
             slot = 0
             if glb <= r2:
-                slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, geo), ti.i32)
+                slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, 0, geo), ti.i32)
                 c0 = itab[slot]
                 c1 = itab[slot + 1]
             if c1 > c0:
@@ -398,11 +424,12 @@ def _occupied_kernel(dtype: torch.dtype):
         ny: ti.i64,
         nz: ti.i64,
         dense: ti.i64,
+        batches: ti.i64,
         cell_size: dt,
         r2: dt,
         out: ti.types.ndarray(dtype=ti.u8, ndim=1),
     ):
-        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense, batches], dt=ti.i64)
         for q in range(queries.shape[0]):
             found = _occupied(
                 queries[q, 0],
@@ -435,12 +462,13 @@ def _occupied_kernel(dtype: torch.dtype):
         ny: ti.i64,
         nz: ti.i64,
         dense: ti.i64,
+        batches: ti.i64,
         cell_size: dt,
         r2: dt,
         cap: ti.i32,
         out: ti.types.ndarray(dtype=ti.u8, ndim=2),
     ):
-        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense, batches], dt=ti.i64)
         for ray in range(samples.shape[0]):
             hits = 0
             for i in range(samples.shape[1]):
@@ -479,7 +507,35 @@ def knn_query(queries, tables, stencil, *, cell_size, radius, k):
         *tables.arrays(),
         stencil,
         tables.offsets,
+        _no_batch(dev),
         *tables.layout.scalars(),
+        0,
+        cell_size,
+        radius * radius,
+        out_idx,
+        out_dist2,
+        out_count,
+    )
+    dist = out_dist2.sqrt_().masked_fill_(out_idx < 0, math.inf)
+    return out_idx, dist, out_count
+
+
+def knn_query_batched(queries, query_batch, tables, stencil, *, cell_size, radius, k):
+    """:func:`knn_query` of a batched grid: query q searches the cloud ``query_batch[q]``
+    (int32) only; indices are into that cloud."""
+    n = queries.shape[0]
+    dev = queries.device
+    out_idx = torch.empty((n, k), dtype=torch.int64, device=dev)
+    out_dist2 = torch.empty((n, k), dtype=queries.dtype, device=dev)
+    out_count = torch.empty((n,), dtype=torch.int64, device=dev)
+    _knn_kernel(queries.dtype, k)(
+        queries,
+        *tables.arrays(),
+        stencil,
+        tables.offsets,
+        query_batch,
+        *tables.layout.scalars(),
+        1,
         cell_size,
         radius * radius,
         out_idx,
@@ -540,20 +596,32 @@ def _build_kernels(dtype: torch.dtype):
             ]
         )
 
+    @ti.func
+    def _batch_of(pbatch: ti.template(), batched: ti.i32, i: ti.i32) -> ti.i64:
+        b = ti.cast(0, ti.i64)
+        if batched != 0:
+            b = ti.cast(pbatch[i], ti.i64)
+        return b
+
     @ti.kernel
     def _mark_cells(
         points: ti.types.ndarray(dtype=dt, ndim=2),
+        pbatch: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        batched: ti.i32,
         cell_size: dt,
         mask: ti.i64,
         flags: ti.types.ndarray(dtype=ti.u8, ndim=1),
     ):
         for i in range(points.shape[0]):
             c = _cell_of(points, i, cell_size)
-            flags[_hash(c[0], c[1], c[2], mask)] = ti.u8(1)
+            b = _batch_of(pbatch, batched, i)
+            flags[_hash(c[0], c[1], c[2], mask) ^ ((b * P4) & mask)] = ti.u8(1)
 
     @ti.kernel
     def _cell_keys(
         points: ti.types.ndarray(dtype=dt, ndim=2),
+        pbatch: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        batched: ti.i32,
         cell_size: dt,
         mask: ti.i64,
         ox: ti.i64,
@@ -563,10 +631,11 @@ def _build_kernels(dtype: torch.dtype):
         ny: ti.i64,
         nz: ti.i64,
         dense: ti.i64,
+        batches: ti.i64,
         keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
     ):
         # key = slot * 512 + Morton code of the point's cell in an 8^3 sub-grid of its cell
-        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense, batches], dt=ti.i64)
         for i in range(points.shape[0]):
             c = _cell_of(points, i, cell_size)
             code = ti.cast(0, ti.i64)
@@ -575,11 +644,14 @@ def _build_kernels(dtype: torch.dtype):
                 sub = ti.min(ti.max(ti.cast(f * 8.0, ti.i64), 0), 7)
                 for bit in ti.static(range(3)):
                     code |= ((sub >> bit) & 1) << (3 * bit + a)
-            keys[i] = _slot(c[0], c[1], c[2], geo) * 512 + code
+            b = _batch_of(pbatch, batched, i)
+            keys[i] = _slot(c[0], c[1], c[2], b, geo) * 512 + code
 
     @ti.kernel
     def _tables(
         points: ti.types.ndarray(dtype=dt, ndim=2),
+        pbatch: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        batched: ti.i32,
         keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
         order: ti.types.ndarray(dtype=ti.i64, ndim=1),
         cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
@@ -594,27 +666,31 @@ def _build_kernels(dtype: torch.dtype):
         ny: ti.i64,
         nz: ti.i64,
         dense: ti.i64,
+        batches: ti.i64,
         chunk_size: ti.i32,
         sorted_points: ti.types.ndarray(dtype=dt, ndim=2),
         ftab: ti.types.ndarray(dtype=dt, ndim=1),
         itab: ti.types.ndarray(dtype=ti.i32, ndim=1),
     ):
-        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense], dt=ti.i64)
+        geo = ti.Vector([mask, ox, oy, oz, nx, ny, nz, dense, batches], dt=ti.i64)
         o_chi = offsets[0]
         o_klo = offsets[1]
         o_khi = offsets[2]
         o_co = offsets[3]
         o_nm = offsets[4]
         o_ord = offsets[5]
+        o_pb = offsets[7]
         n = order.shape[0]
         n_slots = cell_start.shape[0]
         n_chunks = offsets[4] - offsets[3] - 1
         inf = ti.cast(ti.math.inf, dt)
-        for j in range(n):  # the points in slot order, and their original indices
+        for j in range(n):  # the points in slot order, their original indices and batches
             i = ti.cast(order[j], ti.i32)
             for a in ti.static(range(3)):
                 sorted_points[j, a] = points[i, a]
             itab[o_ord + j] = i
+            if batched != 0:
+                itab[o_pb + j] = pbatch[i]
         # chunk ranges and occupancy masks; "or" is order-independent, so the (rare: once per
         # cell) atomics are deterministic
         for j in range(n):
@@ -623,14 +699,18 @@ def _build_kernels(dtype: torch.dtype):
             if pos % chunk_size == 0:
                 itab[o_co + itab[slot] + pos // chunk_size] = j
             c = _cell_of(sorted_points, j, cell_size)
+            b = _batch_of(pbatch, batched, ti.cast(order[j], ti.i32))
             first = pos == 0
-            if not first:
+            if not first:  # a new (cell, batch) run: colliding ones may interleave in a slot
                 p = _cell_of(sorted_points, j - 1, cell_size)
-                first = p[0] != c[0] or p[1] != c[1] or p[2] != c[2]
+                pb = _batch_of(pbatch, batched, ti.cast(order[j - 1], ti.i32))
+                first = p[0] != c[0] or p[1] != c[1] or p[2] != c[2] or pb != b
             if first:
                 # the cell c - offset sees an occupied neighbour at stencil offset s
                 for s in range(27):
-                    q = _slot(c[0] - stencil[s, 0], c[1] - stencil[s, 1], c[2] - stencil[s, 2], geo)
+                    q = _slot(
+                        c[0] - stencil[s, 0], c[1] - stencil[s, 1], c[2] - stencil[s, 2], b, geo
+                    )
                     ti.atomic_or(itab[o_nm + ti.cast(q, ti.i32)], 1 << s)
         itab[o_co + n_chunks] = n
         # bounding boxes by plain reductions (one thread per chunk, then per slot): no atomics
@@ -667,9 +747,15 @@ def dense_limit(n_points: int) -> int:
     return max(8 * n_points, 65_536)
 
 
-def choose_layout(points: torch.Tensor, cell_size: float, layout: str, mark_kernel=None) -> Layout:
-    """The dense layout over the padded bounding box when it is small enough (or ``layout``
-    says so), else a hash table sized by the occupied cells."""
+def choose_layout(
+    points: torch.Tensor,
+    cell_size: float,
+    layout: str,
+    batch: torch.Tensor | None = None,
+    batches: int = 1,
+) -> Layout:
+    """The dense layout over the padded bounding box (one per batch) when it is small enough
+    (or ``layout`` says so), else a hash table sized by the occupied cells."""
     n = points.shape[0]
     npdt = _NP_DTYPES[points.dtype]
     # cells of the extreme coordinates, with the kernels' arithmetic (floor of the quotient in
@@ -680,14 +766,28 @@ def choose_layout(points: torch.Tensor, cell_size: float, layout: str, mark_kern
     lo = np.floor(lo_p / c).astype(np.int64) - 1
     hi = np.floor(hi_p / c).astype(np.int64) + 1
     dims = hi - lo + 1
-    cells = int(np.prod(dims.astype(object)))
+    cells = int(np.prod(dims.astype(object))) * batches
     if layout == "dense" or (layout == "auto" and cells <= dense_limit(n)):
-        return Layout(True, tuple(int(v) for v in lo), tuple(int(v) for v in dims), cells)
+        origin = tuple(int(v) for v in lo)
+        return Layout(True, origin, tuple(int(v) for v in dims), cells, batches)
     wide = 1 << max(4, (2 * n - 1).bit_length())  # first hashing, to count occupied cells
     flags = torch.zeros(wide, dtype=torch.uint8, device=points.device)
-    (mark_kernel or _build_kernels(points.dtype)[0])(points, cell_size, wide - 1, flags)
+    pb, batched = _batch_arg(batch, points.device)
+    _build_kernels(points.dtype)[0](points, pb, batched, cell_size, wide - 1, flags)
     size = table_size_for(int(flags.sum()))
-    return Layout(False, (0, 0, 0), (0, 0, 0), size)
+    return Layout(False, (0, 0, 0), (0, 0, 0), size, batches)
+
+
+@functools.cache
+def _no_batch(device: torch.device) -> torch.Tensor:
+    return torch.zeros(1, dtype=torch.int32, device=device)
+
+
+def _batch_arg(batch: torch.Tensor | None, device: torch.device) -> tuple[torch.Tensor, int]:
+    """A kernel's batch arguments: the int32 batch ids and 1, or a placeholder and 0."""
+    if batch is None:
+        return _no_batch(device), 0
+    return batch, 1
 
 
 @dataclass(frozen=True)
@@ -725,7 +825,7 @@ class Tables:
             "chunk_first": i[: s1 + 1],
             "chunk_offsets": i[o[3] : o[4]],
             "neighbor_mask": i[o[4] : o[5]],
-            "order": i[o[5] :],
+            "order": i[o[5] : o[6]],
         }
 
 
@@ -735,14 +835,19 @@ def build_tables(
     chunk_size: int,
     stencil27: torch.Tensor,
     layout: str = "auto",
+    batch: torch.Tensor | None = None,
+    batches: int = 1,
 ) -> Tables:
-    """Build the grid tables for ``points [n, 3]`` (n >= 1)."""
-    mark, keys_k, tables_k = _build_kernels(points.dtype)
+    """Build the grid tables for ``points [n, 3]`` (n >= 1); ``batch [n]`` (int32, sorted,
+    values below ``batches``) makes one grid of several clouds, each point seen only by the
+    queries of its own batch."""
+    _, keys_k, tables_k = _build_kernels(points.dtype)
     n = points.shape[0]
     dev = points.device
-    lay = choose_layout(points, cell_size, layout, mark)
+    lay = choose_layout(points, cell_size, layout, batch, batches)
+    pb, batched = _batch_arg(batch, dev)
     keys = torch.empty(n, dtype=torch.int64, device=dev)
-    keys_k(points, cell_size, *lay.scalars(), keys)
+    keys_k(points, pb, batched, cell_size, *lay.scalars(), keys)
     order = torch.argsort(keys, stable=True)
     s1 = lay.table_size + 1  # with the sentinel
     cell_count = torch.bincount(keys >> 9, minlength=s1).to(torch.int32)
@@ -752,7 +857,13 @@ def build_tables(
     o_co = s1 + 1
     o_nm = o_co + n_chunks + 1
     o_ord = o_nm + s1
-    itab = torch.empty(o_ord + n, dtype=torch.int32, device=dev)
+    o_ps = o_ord + n  # batched: each batch's first point, then each sorted point's batch
+    o_pb = o_ps + (batches + 1 if batched else 0)
+    itab = torch.empty(o_pb + (n if batched else 0), dtype=torch.int32, device=dev)
+    if batched:
+        counts = torch.bincount(batch, minlength=batches)
+        itab[o_ps] = 0
+        torch.cumsum(counts, 0, dtype=torch.int32, out=itab[o_ps + 1 : o_pb])
     itab[0] = 0
     torch.cumsum(chunks, 0, dtype=torch.int32, out=itab[1 : s1 + 1])
     itab[o_nm : o_nm + s1] = 0
@@ -760,11 +871,13 @@ def build_tables(
     o_klo = 6 * s1
     o_khi = o_klo + 3 * n_chunks
     ftab = torch.empty(o_khi + 3 * n_chunks, dtype=points.dtype, device=dev)
-    offsets = torch.tensor([o_chi, o_klo, o_khi, o_co, o_nm, o_ord], dtype=torch.int32)
+    offsets = torch.tensor([o_chi, o_klo, o_khi, o_co, o_nm, o_ord, o_ps, o_pb], dtype=torch.int32)
     offsets = offsets.to(dev)
     sorted_points = torch.empty_like(points)
     tables_k(
         points,
+        pb,
+        batched,
         keys,
         order,
         cell_start,

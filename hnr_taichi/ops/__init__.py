@@ -1,7 +1,15 @@
 """Public ops: torch tensors in, torch tensors out; no Taichi types cross this boundary."""
 
 from .compositing import Composite, composite
-from .neighbors import HashGrid, Neighbors, any_within, build_hash_grid, radius_knn
+from .neighbors import (
+    HashGrid,
+    Neighbors,
+    any_within,
+    build_batched_grid,
+    build_hash_grid,
+    radius_knn,
+    radius_knn_batched,
+)
 from .sampling import RaySamples, sample_rays, sample_times
 
 __all__ = [
@@ -10,9 +18,11 @@ __all__ = [
     "Neighbors",
     "RaySamples",
     "any_within",
+    "build_batched_grid",
     "build_hash_grid",
     "composite",
     "radius_knn",
+    "radius_knn_batched",
     "sample_rays",
     "sample_times",
 ]

@@ -51,6 +51,8 @@ class HashGrid(NamedTuple):
         table_size: number of real slots (the tables have one more, the empty sentinel).
         layout: ``"dense"`` or ``"hash"``.
         tables: the packed buffers the kernels read (the tables above are views of them).
+        lengths: for a batched grid (:func:`build_batched_grid`), ``[batch]`` int64 points
+            of each cloud (``points`` holds them packed, cloud after cloud); else None.
     """
 
     points: torch.Tensor
@@ -69,6 +71,7 @@ class HashGrid(NamedTuple):
     table_size: int
     layout: str
     tables: Any
+    lengths: torch.Tensor | None = None
 
     @property
     def n_points(self) -> int:
@@ -253,6 +256,15 @@ def _check_grid(grid: object) -> HashGrid:
     return grid
 
 
+def _check_single(grid: HashGrid) -> HashGrid:
+    if grid.lengths is not None:
+        raise ValueError(
+            "grid: expected a grid of one cloud (build_hash_grid); this one is batched "
+            "(build_batched_grid): query it with radius_knn_batched"
+        )
+    return grid
+
+
 def _check_queries(name: str, queries: object, grid: HashGrid) -> torch.Tensor:
     q = _checks.tensor(name, queries, ndim=2, last=3, shape_doc=f"[n_{name}, 3]")
     _checks.same_dtype(name, q, "the grid's points", grid.points)
@@ -288,7 +300,7 @@ def radius_knn(grid: HashGrid, queries: torch.Tensor, k: int, radius: float) -> 
     """
     from ..kernels.neighbors import knn_query
 
-    g = _check_grid(grid)
+    g = _check_single(_check_grid(grid))
     kk = _checks.positive_int("k", k, maximum=MAX_K)
     r = _check_radius(radius, g)
     q = _check_queries("queries", queries, g)
@@ -307,7 +319,7 @@ def any_within(grid: HashGrid, queries: torch.Tensor, radius: float) -> torch.Te
     """``[n_queries]`` bool: whether any point of the grid lies within ``radius`` (inclusive)."""
     from ..kernels.neighbors import any_within as _any_within
 
-    g = _check_grid(grid)
+    g = _check_single(_check_grid(grid))
     r = _check_radius(radius, g)
     q = _check_queries("queries", queries, g)
     if q.shape[0] == 0 or g.n_points == 0:
@@ -323,7 +335,7 @@ def first_within(grid: HashGrid, samples: torch.Tensor, radius: float, cap: int)
     each ray at its ``cap``-th hit."""
     from ..kernels.neighbors import any_within_capped
 
-    g = _check_grid(grid)
+    g = _check_single(_check_grid(grid))
     r = _check_radius(radius, g)
     cap = _checks.positive_int("cap", cap)
     x = _checks.tensor("samples", samples, ndim=3, last=3, shape_doc="[n_rays, n, 3]")
@@ -334,3 +346,144 @@ def first_within(grid: HashGrid, samples: torch.Tensor, radius: float, cap: int)
         q.contiguous(), g.tables, stencil(g, r), cell_size=g.cell_size, radius=r, cap=cap
     )
     return out.bool()
+
+
+def build_batched_grid(
+    points: torch.Tensor,
+    cell_size: float,
+    lengths: torch.Tensor | None = None,
+    layout: str = "auto",
+) -> HashGrid:
+    """One grid over a batch of clouds ``points [batch, max_points, 3]`` (padded; cloud b's
+    points are ``points[b, :lengths[b]]``, pytorch3d's ``lengths`` convention, default all),
+    for :func:`radius_knn_batched`: one build and one query launch serve every cloud (the
+    views or environments of a decision), each query seeing its own cloud only.
+
+    Example:
+        >>> grid = build_batched_grid(torch.rand(4, 500, 3), 0.1, torch.tensor([500, 20, 0, 7]))
+    """
+    from ..kernels.neighbors import build_tables, choose_layout
+
+    x = _checks.tensor("points", points, ndim=3, last=3, shape_doc="[batch, max_points, 3]")
+    cell = _checks.positive_float("cell_size", cell_size)
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
+    n_b, n_p = x.shape[0], x.shape[1]
+    lens = _check_lengths("lengths", lengths, n_b, n_p, x.device)
+    valid = torch.arange(n_p, device=x.device)[None, :] < lens[:, None]
+    packed = x.detach()[valid].contiguous()
+    if packed.shape[0] == 0 or n_b == 0:
+        single = build_hash_grid(packed, cell)
+        return single._replace(lengths=lens)
+    if cell >= _max_squarable(packed.dtype):
+        raise ValueError(
+            f"cell_size: expected a value < {_max_squarable(packed.dtype):.3g} for "
+            f"{packed.dtype} points, got {cell!r}"
+        )
+    m = _checks.magnitude("points", packed)
+    limit = max_coordinate(packed.dtype, cell)
+    if m >= limit:
+        raise ValueError(
+            f"points: coordinates up to {m:.3g} are too large for cell_size {cell} and "
+            f"{packed.dtype} (|coordinate| must be < {limit:.3g})"
+        )
+    batch = torch.repeat_interleave(
+        torch.arange(n_b, dtype=torch.int32, device=x.device), lens
+    ).contiguous()
+    if layout == "dense":
+        cells = choose_layout(packed, cell, "dense", batch, n_b).table_size
+        if cells > MAX_DENSE_CELLS:
+            raise ValueError(
+                f"layout: 'dense' needs {cells} cells for these clouds at cell_size {cell} "
+                f"(at most {MAX_DENSE_CELLS}); use 'auto' or 'hash'"
+            )
+    t = build_tables(packed, cell, CHUNK, _stencil_cpu(1).to(x.device), layout, batch, n_b)
+    v = t.views()
+    return HashGrid(
+        points=packed,
+        sorted_points=t.sorted_points,
+        order=v["order"],
+        cell_start=t.cell_start,
+        cell_count=t.cell_count,
+        cell_lo=v["cell_lo"],
+        cell_hi=v["cell_hi"],
+        chunk_first=v["chunk_first"],
+        chunk_offsets=v["chunk_offsets"],
+        chunk_lo=v["chunk_lo"],
+        chunk_hi=v["chunk_hi"],
+        neighbor_mask=v["neighbor_mask"],
+        cell_size=cell,
+        table_size=t.layout.table_size,
+        layout="dense" if t.layout.dense else "hash",
+        tables=t,
+        lengths=lens,
+    )
+
+
+def _check_lengths(
+    name: str, lengths: object, batch: int, maximum: int, device: torch.device
+) -> torch.Tensor:
+    if lengths is None:
+        return torch.full((batch,), maximum, dtype=torch.int64, device=device)
+    if not isinstance(lengths, torch.Tensor) or lengths.dtype not in (torch.int32, torch.int64):
+        raise TypeError(f"{name}: expected an int32 or int64 tensor [{batch}], got {lengths!r}")
+    if lengths.shape != (batch,):
+        raise ValueError(f"{name}: expected shape [{batch}], got {list(lengths.shape)}")
+    lens = lengths.to(device=device, dtype=torch.int64)
+    if batch and (int(lens.min()) < 0 or int(lens.max()) > maximum):
+        raise ValueError(
+            f"{name}: expected values in [0, {maximum}], got {lens.min()} .. {lens.max()}"
+        )
+    return lens
+
+
+def radius_knn_batched(
+    grid: HashGrid,
+    queries: torch.Tensor,
+    k: int,
+    radius: float,
+    lengths: torch.Tensor | None = None,
+) -> Neighbors:
+    """:func:`radius_knn` of every cloud of a batched grid in one launch.
+
+    Args:
+        grid: from :func:`build_batched_grid` over ``batch`` clouds.
+        queries: ``[batch, max_queries, 3]``, cloud b's queries ``queries[b, :lengths[b]]``.
+        k, radius: as :func:`radius_knn`.
+        lengths: ``[batch]`` valid queries per cloud (default all).
+
+    Returns:
+        :class:`Neighbors` with ``idx`` / ``dist`` ``[batch, max_queries, k]`` (indices into
+        the query's own cloud, ``points[b]``) and ``counts`` ``[batch, max_queries]``; exactly
+        ``radius_knn(build_hash_grid(points[b, :n_b]), queries[b, :m_b], k, radius)`` for
+        each b; padding queries get -1 / inf / 0.
+    """
+    from ..kernels.neighbors import knn_query_batched
+
+    g = _check_grid(grid)
+    if g.lengths is None:
+        raise ValueError("grid: expected a batched grid from build_batched_grid")
+    kk = _checks.positive_int("k", k, maximum=MAX_K)
+    r = _check_radius(radius, g)
+    x = _checks.tensor("queries", queries, ndim=3, last=3, shape_doc="[batch, max_queries, 3]")
+    n_b, n_q = x.shape[0], x.shape[1]
+    if n_b != g.lengths.shape[0]:
+        raise ValueError(
+            f"queries: expected {g.lengths.shape[0]} clouds (the grid's batch), got {n_b}"
+        )
+    qlens = _check_lengths("lengths", lengths, n_b, n_q, x.device)
+    valid = torch.arange(n_q, device=x.device)[None, :] < qlens[:, None]
+    packed = _check_queries("queries", x[valid], g)
+    idx = torch.full((n_b, n_q, kk), -1, dtype=torch.int64, device=x.device)
+    dist = torch.full((n_b, n_q, kk), math.inf, dtype=x.dtype, device=x.device)
+    counts = torch.zeros((n_b, n_q), dtype=torch.int64, device=x.device)
+    if packed.shape[0] == 0 or g.n_points == 0:
+        return Neighbors(idx=idx, dist=dist, counts=counts)
+    qbatch = torch.repeat_interleave(
+        torch.arange(n_b, dtype=torch.int32, device=x.device), qlens
+    ).contiguous()
+    i, d, c = knn_query_batched(
+        packed, qbatch, g.tables, stencil(g, r), cell_size=g.cell_size, radius=r, k=kk
+    )
+    idx[valid], dist[valid], counts[valid] = i, d, c
+    return Neighbors(idx=idx, dist=dist, counts=counts)
