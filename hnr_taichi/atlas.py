@@ -109,9 +109,9 @@ import torch
 import torch.nn.functional as F
 
 from hnr_taichi import geometry
-from hnr_taichi.checkpoint import git_revision, read_versions
 from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud, lift_features
 from hnr_taichi.files import atomic_open, atomic_write_json, file_sha256, remove_stale_temporaries
+from hnr_taichi.provenance import git_revision, read_versions
 
 __all__ = [
     "ATLAS_FORMAT_VERSION",
@@ -666,10 +666,6 @@ class AtlasViews(NamedTuple):
     view_depth: torch.Tensor | None = None
 
 
-def _wrap_angle(a: np.ndarray) -> np.ndarray:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 class HouseAtlas:
     """The atlas entry of one house, its arrays memory-mapped (read lazily).
 
@@ -846,7 +842,7 @@ class HouseAtlas:
         err = np.linalg.norm(self.points[choice, :2] - xy, axis=1)
         step = 2.0 * math.pi / self.n_headings
         hi = np.rint(np.mod(h, 2.0 * math.pi) / step).astype(np.int64) % self.n_headings
-        herr = np.abs(_wrap_angle(h - hi * step))
+        herr = np.abs(geometry.wrap_angle(h - hi * step))
         out = Snap(choice, hi, self.points[choice], hi * step, err, herr)
         if single:
             return Snap(

@@ -2,7 +2,8 @@
 
 A checkpoint file holds the model's name, its configuration, its state (state_dicts, optimizer
 state, step, RNG states, ...), the package / torch / python versions, the git revision and the
-creation time, with a SHA-256 of the payload so that a truncated or corrupted file is refused.
+creation time (versions and revision from :mod:`hnr_taichi.provenance`), with a SHA-256 of the
+payload so that a truncated or corrupted file is refused.
 
 File layout::
 
@@ -30,26 +31,21 @@ import io
 import logging
 import os
 import pickle
-import platform
-import subprocess
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from .files import atomic_write_bytes
+from .provenance import git_revision, read_versions
 
 __all__ = [
     "Checkpoint",
     "save_checkpoint",
     "load_checkpoint",
     "is_checkpoint_file",
-    "read_versions",
-    "git_revision",
 ]
 
 logger = logging.getLogger(__name__)
@@ -57,7 +53,6 @@ logger = logging.getLogger(__name__)
 _MAGIC = b"HNRCKPT1"
 _DIGEST_SIZE = 32
 _FORMAT_VERSION = 1
-_PACKAGE_DIR = Path(__file__).resolve().parent
 
 
 @dataclass(frozen=True)
@@ -86,54 +81,6 @@ class Checkpoint:
     versions: dict[str, str] = field(default_factory=dict)
     git_revision: str | None = None
     created: str = ""
-
-
-def read_versions() -> dict[str, str]:
-    """Versions of python, the platform and the packages the project depends on."""
-    versions = {"python": platform.python_version(), "platform": platform.platform()}
-    package = sys.modules.get("hnr_taichi")
-    versions["hnr_taichi"] = str(
-        getattr(package, "__version__", None) or _dist_version("hnr-taichi")
-    )
-    versions["torch"] = str(torch.__version__)
-    for dist in ("numpy", "open_clip_torch", "taichi", "open3d", "trimesh"):
-        found = _dist_version(dist)
-        if found is not None:
-            versions[dist] = found
-    return versions
-
-
-def _dist_version(dist: str) -> str | None:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def git_revision(directory: str | os.PathLike | None = None) -> str | None:
-    """``git rev-parse HEAD`` in ``directory`` (default: the package's own directory).
-
-    Returns None, quietly, when git is missing, the directory is not a repository or git fails.
-    """
-    cwd = Path(directory) if directory is not None else _PACKAGE_DIR
-    try:
-        result = subprocess.run(
-            ["git", "rev-parse", "--show-toplevel", "HEAD"],
-            cwd=cwd,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    lines = result.stdout.split()
-    if result.returncode != 0 or len(lines) != 2:
-        return None
-    toplevel, revision = lines
-    if directory is None and Path(toplevel).resolve() / "hnr_taichi" != _PACKAGE_DIR:
-        return None  # installed inside some other repository: its revision is not ours
-    return revision
 
 
 def _config_to_dict(config: Any) -> tuple[dict[str, Any], str | None]:

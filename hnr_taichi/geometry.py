@@ -14,7 +14,8 @@ Conventions (DESIGN.md):
   :func:`yaw_to_habitat_quaternion`, which all use the one matrix :data:`HABITAT_TO_WORLD`.
 
 Every function accepts numpy arrays or torch tensors and returns torch tensors (float64 unless
-the input is a floating torch tensor, whose dtype is kept).
+the input is a floating torch tensor, whose dtype is kept), except :func:`wrap_angle`, which keeps
+the kind of its input (angles are wrapped to ``[-pi, pi)`` everywhere in the project).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ __all__ = [
     "HABITAT_TO_WORLD",
     "HFOV_DEG",
     "N_VIEWS",
+    "VIEW_STEP",
     "camera_rays",
     "camera_to_world",
     "downsize_depth",
@@ -43,12 +45,14 @@ __all__ = [
     "ray_directions_camera",
     "ray_yaws",
     "world_to_habitat_position",
+    "wrap_angle",
     "yaw_to_habitat_quaternion",
 ]
 
 CAMERA_HEIGHT: float = 1.25  # camera height above the floor, metres
 HFOV_DEG: float = 90.0  # default horizontal field of view, degrees
 N_VIEWS: int = 12  # views per panorama, 30 deg apart
+VIEW_STEP: float = 2.0 * math.pi / N_VIEWS  # radians between neighbouring panorama views
 DEPTH_MAX: float = 10.0  # depth is clipped to [0, DEPTH_MAX] metres
 
 #: Habitat (x right, y up, z backwards; the agent faces -z) to world (z up) rotation:
@@ -74,6 +78,29 @@ def _as_float_tensor(
     if dtype is not None or device is not None:
         t = t.to(dtype=dtype, device=device)
     return t
+
+
+def wrap_angle(angle: Any) -> Any:
+    """Wrap angles (radians) to ``[-pi, pi)``: ``(angle + pi) mod 2 pi - pi``.
+
+    A torch tensor gives a tensor of its dtype and device (``torch.remainder``); a number or a
+    0-d array gives a float; anything else array-like gives a float64 numpy array. Floats, numpy
+    and float64 tensors give the same bits.
+
+    Raises:
+        TypeError: ``angle`` is not a number, an array of numbers or a tensor.
+    """
+    if isinstance(angle, torch.Tensor):
+        return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
+    try:
+        a = np.asarray(angle, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(
+            f"angle: expected a number, an array of numbers or a tensor, got "
+            f"{type(angle).__name__}: {angle!r}"
+        ) from exc
+    wrapped = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return float(wrapped) if wrapped.ndim == 0 else wrapped
 
 
 def _check_positive_int(value: Any, name: str) -> int:

@@ -31,7 +31,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -44,10 +43,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import geometry
-from .checkpoint import git_revision, load_checkpoint, read_versions
+from .checkpoint import load_checkpoint
 from .feature_cloud import FeatureCloud, RGBPointCloud, lift_features
-from .files import atomic_write_bytes, file_sha256, remove_stale_temporaries, trim_jsonl
+from .files import file_sha256, remove_stale_temporaries, trim_jsonl
 from .model import HNR, HNRConfig
+from .provenance import resume_checkpoint, write_run_files
 from .runlog import SCHEMAS, TensorBoardLog
 
 __all__ = [
@@ -540,27 +540,6 @@ def _dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def _write_json_atomic(path: Path, data: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(data, indent=1, default=str) + "\n").encode())
-
-
-def _write_run_files(cfg: PretrainConfig, hnr_cfg: HNRConfig, run_dir: Path, world: int) -> None:
-    _write_json_atomic(
-        run_dir / "config.json",
-        {"pretrain": dataclasses.asdict(cfg), "model": hnr_cfg.to_dict()},
-    )
-    _write_json_atomic(
-        run_dir / "versions.json",
-        {
-            "versions": read_versions(),
-            "git_revision": git_revision(),
-            "argv": sys.argv,
-            "world_size": world,
-            "torch_threads": torch.get_num_threads(),
-        },
-    )
-
-
 def _gather(obj: Any, world: int) -> list[Any]:
     if world == 1:
         return [obj]
@@ -656,9 +635,7 @@ def pretrain(
     sampler = EpisodeSampler(cfg, encoder, seeds, (cfg.seed, rank))
     torch.manual_seed(cfg.seed * 1000 + rank)  # dropout
     step = 0
-    if cfg.resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"resume: no checkpoint at {str(ckpt_path)!r}")
+    if resume_checkpoint(ckpt_path, cfg.resume) is not None:
         ckpt = load_checkpoint(ckpt_path, expected_model="hnr")
         saved_cfg = HNRConfig.from_dict(dict(ckpt.config))
         if saved_cfg != model.cfg:
@@ -679,7 +656,11 @@ def pretrain(
         torch.set_rng_state(mine["torch_rng"])
         logger.info("resumed from %s at step %d", ckpt_path, step)
     if rank == 0:
-        _write_run_files(cfg, model.cfg, run_dir, world)
+        write_run_files(
+            run_dir,
+            {"pretrain": dataclasses.asdict(cfg), "model": model.cfg.to_dict()},
+            world_size=world,
+        )
     net: nn.Module = _StepModule(model, cfg.rgbd_resolution)
     if world > 1:
         net = nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)

@@ -213,8 +213,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--start / --max-batch: expected 1 <= start <= max_batch, got {args.start}")
 
     import hnr_taichi
-    from hnr_taichi.checkpoint import read_versions
     from hnr_taichi.files import atomic_write_json
+    from hnr_taichi.provenance import read_versions
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -1,4 +1,5 @@
-"""Tests for hnr_taichi.checkpoint: round trip, integrity, model-name check, atomic writes."""
+"""Tests for hnr_taichi.checkpoint: round trip, integrity, model-name check, atomic writes
+(versions and git revision: tests/test_provenance.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,6 @@ import torch
 from hnr_taichi import checkpoint as ckpt_mod
 from hnr_taichi.checkpoint import (
     Checkpoint,
-    git_revision,
     is_checkpoint_file,
     load_checkpoint,
     save_checkpoint,
@@ -79,10 +79,6 @@ def test_dict_config_and_no_expected_model(tmp_path):
     assert loaded.config == {"a": 1, "b": [1, 2]}
     assert loaded.config_type is None
     assert torch.equal(loaded.state["x"], torch.arange(3))
-
-
-def test_git_revision_fails_quietly_outside_a_repository(tmp_path):
-    assert git_revision(tmp_path) is None
 
 
 @pytest.mark.parametrize("keep_fraction", [0.0, 0.001, 0.5, 0.999])
@@ -180,24 +176,6 @@ def test_untrusted_objects_need_weights_only_false(tmp_path):
     assert str(path) in str(info.value)
     loaded = load_checkpoint(path, weights_only=False)
     np.testing.assert_array_equal(loaded.state["array"], np.arange(3))
-
-
-def test_git_revision_parses_and_checks_the_repository(monkeypatch, tmp_path):
-    class _Result:
-        def __init__(self, stdout: str, returncode: int = 0) -> None:
-            self.stdout, self.returncode = stdout, returncode
-
-    package_root = ckpt_mod._PACKAGE_DIR.parent
-    monkeypatch.setattr(
-        ckpt_mod.subprocess, "run", lambda *a, **k: _Result(f"{package_root}\nabc123\n")
-    )
-    assert git_revision() == "abc123"
-    monkeypatch.setattr(
-        ckpt_mod.subprocess, "run", lambda *a, **k: _Result(f"{tmp_path}\ndef456\n")
-    )
-    assert git_revision() is None  # installed inside another repository
-    monkeypatch.setattr(ckpt_mod.subprocess, "run", lambda *a, **k: _Result("", 128))
-    assert git_revision() is None
 
 
 def test_written_file_is_not_private_to_the_temp_file_mode(tmp_path):

@@ -137,8 +137,10 @@ def _policy_argv(cfg) -> list[str]:
         value = getattr(cfg, f.name)
         if value == f.default:
             continue
-        if f.name in ("resume", "progress"):
-            argv.append(f"--no-{f.name}")
+        if f.name == "resume":
+            argv.append("--resume" if value else "--no-resume")
+        elif f.name == "progress":
+            argv.append("--no-progress")
         else:
             argv += ["--" + f.name.replace("_", "-"), str(value)]
     return argv
@@ -167,7 +169,7 @@ def test_killed_policy_training_resumes_to_the_same_parameters(data, tmp_path, o
     assert _logged(run_log, "iteration") > at  # the killed run got past its checkpoint
     assert not (tmp_path / "killed" / "policy.pt").exists()
 
-    resumed = train_policy(cfg)  # resume=True is the default
+    resumed = train_policy(cfg)  # resume=None, the default: from the checkpoint that is there
     straight = train_policy(dataclasses.replace(cfg, out=str(tmp_path / "straight")))
     a, meta_a = load_policy_checkpoint(straight)
     b, meta_b = load_policy_checkpoint(resumed)

@@ -195,3 +195,28 @@ def test_yaw_quaternion_round_trip(yaw):
     fwd_w = geometry.habitat_to_world_position(fwd_h).numpy()
     assert fwd_w[0] == pytest.approx(math.cos(yaw), abs=1e-9)
     assert fwd_w[1] == pytest.approx(math.sin(yaw), abs=1e-9)
+
+
+def test_wrap_angle_is_half_open_and_keeps_the_kind_of_its_input():
+    wrap = geometry.wrap_angle
+    assert wrap(math.pi) == wrap(-math.pi) == -math.pi  # [-pi, pi): +pi maps to -pi
+    assert wrap(0) == 0.0 and isinstance(wrap(np.float32(1.0)), float)
+    assert wrap(7.0) == pytest.approx(7.0 - 2 * math.pi)
+    arr = wrap([3 * math.pi, -7.0])
+    assert isinstance(arr, np.ndarray) and arr.dtype == np.float64
+    np.testing.assert_allclose(arr, [-math.pi, 2 * math.pi - 7.0])
+    t = wrap(torch.tensor([math.pi, 4.0], dtype=torch.float32))
+    assert t.dtype == torch.float32
+    torch.testing.assert_close(t, torch.tensor([-math.pi, 4.0 - 2 * math.pi]))
+    with pytest.raises(TypeError, match="angle"):
+        wrap("north")
+    assert geometry.N_VIEWS * geometry.VIEW_STEP == pytest.approx(2 * math.pi)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-1e4, 1e4))
+def test_wrap_angle_agrees_for_floats_numpy_and_float64_tensors(a):
+    w = geometry.wrap_angle(a)
+    assert -math.pi <= w < math.pi and abs(math.remainder(w - a, 2 * math.pi)) < 1e-9
+    assert geometry.wrap_angle(np.array([a]))[0] == w
+    assert float(geometry.wrap_angle(torch.tensor([a], dtype=torch.float64))[0]) == w

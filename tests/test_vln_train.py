@@ -66,8 +66,10 @@ def test_resume_gives_identical_parameters(data, tmp_path):
     assert ckpt.state["iteration"] == 2
     # the run folder: resolved config, versions, git revision, a JSON line per iteration
     info = json.loads((tmp_path / "a" / "config.json").read_text())
-    assert info["config"]["iterations"] == 2 and "torch" in info["versions"]
-    assert "git_revision" in info
+    assert info["config"]["iterations"] == 2 and info["config_type"] == "PolicyTrainConfig"
+    versions = json.loads((tmp_path / "a" / "versions.json").read_text())
+    assert "torch" in versions["versions"] and "git_revision" in versions
+    assert versions["world_size"] == 1
     rows = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2]
     assert all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)

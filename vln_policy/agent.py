@@ -48,6 +48,7 @@ import torch.nn.functional as F
 
 from hnr_taichi import geometry
 from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud
+from hnr_taichi.geometry import N_VIEWS, VIEW_STEP
 from hnr_taichi.world import Action, World
 from vln_policy import metrics as vm
 from vln_policy.env import VLNEnv
@@ -98,8 +99,6 @@ VARIANTS = ("single_view", "hnr_lookahead", "gt_lookahead")
 TARGETS = ("soft", "hard")
 WAYPOINT_SOURCES = ("predictor", "occupancy")
 STOP_AGAINST = ("candidates", "branch")
-N_VIEWS = 12
-VIEW_STEP = 2.0 * math.pi / N_VIEWS
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from hnr_taichi.geometry import wrap_angle
 from hnr_taichi.world import Action, Agent, World
 from vln_policy import metrics as vm
 from vln_policy.episodes.r2r import Episode, GroundTruth
@@ -117,10 +118,6 @@ class Observation:
     snap: Any = None
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def controller_action(
     world: World,
     position: np.ndarray,
@@ -158,7 +155,7 @@ def controller_action(
             wp = q
             break
     desired = math.atan2(wp[1] - p[1], wp[0] - p[0])
-    err = _wrap(desired - heading)
+    err = wrap_angle(desired - heading)
     if abs(err) > 0.5 * turn_angle + 1e-6:
         return Action.TURN_LEFT if err > 0 else Action.TURN_RIGHT
     return Action.FORWARD

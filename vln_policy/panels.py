@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from hnr_taichi import geometry
+from hnr_taichi.geometry import N_VIEWS
 from hnr_taichi.plots import save_figure
 from vln_policy.agent import VARIANTS, DecisionTrace, NavigationModels
 from vln_policy.graph import NodeKind
@@ -42,8 +43,6 @@ from vln_policy.plots import CandidateViews, decision_figure
 __all__ = ["DecisionPanels"]
 
 logger = logging.getLogger(__name__)
-
-N_VIEWS = 12
 
 
 class DecisionPanels:

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from hnr_taichi.geometry import N_VIEWS
 from hnr_taichi.plots import (
     COLOURS,
     MAP_COLOURS,
@@ -45,8 +46,6 @@ __all__ = [
     "episode_map_figure",
     "navigation_results_figure",
 ]
-
-N_VIEWS = 12
 
 
 # ----------------------------------------------------------------------------- the map

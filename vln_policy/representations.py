@@ -39,6 +39,7 @@ from typing import ClassVar, NamedTuple
 
 import torch
 
+from hnr_taichi.geometry import N_VIEWS, VIEW_STEP, wrap_angle
 from vln_policy.waypoints import WaypointCandidates, WaypointPredictor
 
 __all__ = [
@@ -56,9 +57,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-N_VIEWS = 12
-VIEW_STEP = 2.0 * math.pi / N_VIEWS
 
 
 class CandidateQuery(NamedTuple):
@@ -133,8 +131,14 @@ def mean_view_encoder(
 
 
 def _wrap(angle: torch.Tensor) -> torch.Tensor:
-    """Angles to ``(-pi, pi]``."""
-    return math.pi - torch.remainder(math.pi - angle, 2.0 * math.pi)
+    """Angles to ``(-pi, pi]``: the mirror image of :func:`hnr_taichi.geometry.wrap_angle`.
+
+    Bit for bit ``pi - ((pi - angle) mod 2 pi)`` (a zero stays positive), the arithmetic the
+    shipped policies were trained and evaluated with; ``[-pi, pi)`` itself would round half the
+    float32 view angles one ulp differently. No caller is at the boundary (the view offsets lie
+    within half a view step of 0, the turn limit compares ``abs``).
+    """
+    return 0.0 - wrap_angle(-angle)
 
 
 def candidate_positions(query: CandidateQuery) -> tuple[torch.Tensor, torch.Tensor]:

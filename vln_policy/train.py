@@ -27,10 +27,12 @@ CLIP-encoded, and the agent is placed at the chosen node along its geodesic inst
 there action by action (`vln_policy.env`). Evaluation never reads the atlas and always runs the
 low-level controller.
 
-Run folder (``out``): ``config.json`` (resolved config, versions, git revision),
-``log.jsonl`` (one JSON object per iteration), the same records as TensorBoard events in
-``tensorboard/`` (rank 0; ``tensorboard --logdir <out>``), ``checkpoint.pt`` (latest; atomic)
-and ``policy.pt`` (final model).
+Run folder (``out``): ``config.json`` (resolved config) and ``versions.json`` (versions, git
+revision, command line; both by `hnr_taichi.provenance.write_run_files`), ``log.jsonl`` (one
+JSON object per iteration), the same records as TensorBoard events in ``tensorboard/`` (rank 0;
+``tensorboard --logdir <out>``), ``checkpoint.pt`` (latest; atomic) and ``policy.pt`` (final
+model). A run continues from ``checkpoint.pt`` when it is there (``resume=None``); ``resume=True``
+requires it (a missing checkpoint is an error naming it), ``resume=False`` starts over.
 
 Waypoint predictor (`train_waypoints`, `WaypointTrainConfig`): panoramas at random navigable
 points of the train houses, targets from the occupancy grid's free distance
@@ -55,8 +57,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions
+from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.files import atomic_write_json, remove_stale_temporaries, trim_jsonl
+from hnr_taichi.provenance import resume_checkpoint, write_run_files
 from hnr_taichi.runlog import SCHEMAS, TensorBoardLog
 from vln_policy.agent import VARIANTS, AgentConfig, LookaheadAgent
 from vln_policy.checkpoints import build_models
@@ -78,7 +81,6 @@ __all__ = [
     "WaypointTrainConfig",
     "train_policy",
     "train_waypoints",
-    "write_run_info",
 ]
 
 logger = logging.getLogger(__name__)
@@ -119,7 +121,7 @@ class PolicyTrainConfig:
     ffn_size: int = 256  # PolicyConfig.ffn_size
     checkpoint_every: int = 10  # iterations between checkpoints
     max_minutes: float | None = None  # wall-clock budget: checkpoint and stop when spent
-    resume: bool = True  # continue from out/checkpoint.pt when it exists
+    resume: bool | None = None  # from out/checkpoint.pt: True needs it, None if present, False not
     progress: bool = True  # tqdm progress bar (rank 0)
     tensorboard: bool = True  # also write the log as TensorBoard events (out/tensorboard)
     atlas: str | None = None  # feature atlas folder of the training houses (None: render live)
@@ -187,17 +189,9 @@ class PolicyTrainConfig:
         return self.teacher_start + f * (self.teacher_end - self.teacher_start)
 
 
-def write_run_info(out: Path, config: Any, **extra: Any) -> Path:
-    """Write ``out/config.json``: the resolved config, versions and git revision."""
-    out.mkdir(parents=True, exist_ok=True)
-    info = {
-        "config": dataclasses.asdict(config),
-        "config_type": type(config).__name__,
-        "versions": read_versions(),
-        "git_revision": git_revision(),
-        **extra,
-    }
-    return atomic_write_json(out / "config.json", info, indent=2, default=str)
+def _run_config(config: Any, **resolved: Any) -> dict[str, Any]:
+    """What ``config.json`` holds: the config, its class name and what the run resolved."""
+    return {"config": dataclasses.asdict(config), "config_type": type(config).__name__, **resolved}
 
 
 class _Distributed:
@@ -306,6 +300,7 @@ def train_policy(
     cfg = config
     dist = _Distributed()
     out = Path(cfg.out)
+    resume_from = resume_checkpoint(out / "checkpoint.pt", cfg.resume)  # before the slow set-up
     episodes = read_episodes(cfg.episodes)
     ep_list = list(episodes)
     if not ep_list:
@@ -347,8 +342,8 @@ def train_policy(
     optim = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
     ckpt_path = out / "checkpoint.pt"
-    if cfg.resume and ckpt_path.is_file():
-        ckpt = load_checkpoint(ckpt_path, expected_model=POLICY_MODEL_NAME)
+    if resume_from is not None:
+        ckpt = load_checkpoint(resume_from, expected_model=POLICY_MODEL_NAME)
         if ckpt.config != dataclasses.asdict(policy.config):
             raise ValueError(
                 f"resume: {ckpt_path} holds a policy of config {ckpt.config}, expected "
@@ -361,7 +356,9 @@ def train_policy(
     dist.broadcast(policy)
     rank0 = dist.rank == 0
     if rank0:
-        write_run_info(out, cfg, world_size=dist.world_size, n_train_episodes=len(ep_list))
+        write_run_files(
+            out, _run_config(cfg, n_train_episodes=len(ep_list)), world_size=dist.world_size
+        )
     agent = LookaheadAgent(models, cfg.agent_config())
     rollouts = dist.wrap(_Rollouts(policy, agent))
     env_cfg = EnvConfig(
@@ -565,7 +562,7 @@ def train_waypoints(config: WaypointTrainConfig) -> tuple[Path, dict[str, float]
     """
     cfg = config
     out = Path(cfg.out)
-    write_run_info(out, cfg)
+    write_run_files(out, _run_config(cfg))
     t0 = time.perf_counter()
     d_tr, f_tr = _waypoint_data(
         cfg.train_scenes,

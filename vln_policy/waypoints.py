@@ -46,6 +46,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hnr_taichi.checkpoint import load_checkpoint, save_checkpoint
+from hnr_taichi.geometry import N_VIEWS
 
 __all__ = [
     "WAYPOINT_MODEL_NAME",
@@ -70,7 +71,6 @@ logger = logging.getLogger(__name__)
 
 WAYPOINT_MODEL_NAME = "waypoint_predictor"
 
-N_VIEWS = 12
 N_ANGLES = 120
 N_DISTANCES = 12
 DISTANCE_STEP = 0.25

@@ -35,8 +35,8 @@ from hnr_taichi.atlas import (
     clip_provenance,
     parse_seeds,
 )
-from hnr_taichi.checkpoint import git_revision, read_versions
 from hnr_taichi.files import atomic_write_json
+from hnr_taichi.provenance import git_revision, read_versions
 
 __all__ = ["AtlasCommand", "main", "run"]
 

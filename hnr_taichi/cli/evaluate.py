@@ -42,9 +42,10 @@ import torch
 import torch.nn.functional as F
 
 from hnr_taichi import geometry
-from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions
+from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.model import HNR, HNRConfig
+from hnr_taichi.provenance import git_revision, read_versions
 
 __all__ = ["BIN_EDGES", "BIN_NAMES", "EvalConfig", "adapt_k", "evaluate", "main", "plot_png"]
 

@@ -38,7 +38,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
@@ -52,11 +51,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hnr_taichi.checkpoint import git_revision, load_checkpoint, read_versions, save_checkpoint
+from hnr_taichi.checkpoint import load_checkpoint, save_checkpoint
 from hnr_taichi.clip.configs import build_clip_model, synthetic_clip_config
 from hnr_taichi.clip.encoder import ClipEncoder, bf16_supported
 from hnr_taichi.clip.weights import load_clip, save_clip, synthetic_clip_path
 from hnr_taichi.files import atomic_open, atomic_write_bytes
+from hnr_taichi.provenance import git_revision, read_versions, resume_checkpoint, write_run_files
 from hnr_taichi.runlog import SCHEMAS, TensorBoardLog, clip_eval_scalars
 
 __all__ = [
@@ -1066,20 +1066,6 @@ def _prepare_batch(
     return (x - mean) / std
 
 
-def _write_run_files(cfg: TrainConfig, run_dir: Path) -> None:
-    _write_text_atomic(
-        run_dir / "config.json", json.dumps(dataclasses.asdict(cfg), indent=1) + "\n"
-    )
-    info = {
-        "versions": read_versions(),
-        "git_revision": git_revision(),
-        "argv": sys.argv,
-        "torch_threads": torch.get_num_threads(),
-        "bf16_supported": bf16_supported("cpu"),
-    }
-    _write_text_atomic(run_dir / "versions.json", json.dumps(info, indent=1) + "\n")
-
-
 _TRAIN_MODEL_NAME = "clip-train"
 
 
@@ -1107,12 +1093,8 @@ def train(
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / "checkpoint.pt"
-    if cfg.resume and not ckpt_path.is_file():
-        raise FileNotFoundError(
-            f"resume: there is no checkpoint {str(ckpt_path)!r} to resume from (run_dir "
-            f"{cfg.run_dir!r})"
-        )
-    _write_run_files(cfg, run_dir)
+    resume_checkpoint(ckpt_path, cfg.resume)  # an explicit resume needs the checkpoint
+    write_run_files(run_dir, cfg, bf16_supported=bf16_supported("cpu"))
 
     t_data = time.perf_counter()
     shards = build_dataset(cfg.data, data_progress)

@@ -34,6 +34,7 @@ import open_clip
 import torch
 from torch import nn
 
+from hnr_taichi.assets import ASSETS_ENV, assets_dir
 from hnr_taichi.checkpoint import is_checkpoint_file, load_checkpoint, save_checkpoint
 from hnr_taichi.clip.configs import SYNTHETIC_CLIP_CONFIG, build_clip_model, synthetic_clip_config
 
@@ -41,7 +42,6 @@ __all__ = [
     "CLIP_MODEL_NAME",
     "ClipWeightsUnavailableError",
     "LoadedClip",
-    "assets_dir",
     "synthetic_clip_path",
     "load_clip",
     "random_clip",
@@ -85,14 +85,6 @@ class LoadedClip:
     spec: str
     source: str
     config: dict[str, Any] | None = None
-
-
-def assets_dir() -> Path:
-    """The project's assets folder: ``$HNR_TAICHI_ASSETS`` if set, else ``<repo>/assets``."""
-    env = os.environ.get("HNR_TAICHI_ASSETS")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "assets"
 
 
 def synthetic_clip_path() -> Path:
@@ -189,7 +181,7 @@ def _load_synthetic(device: str | torch.device) -> LoadedClip:
         raise FileNotFoundError(
             f"the shipped synthetic CLIP checkpoint {str(path)!r} does not exist. Create it by "
             f"training the synthetic CLIP on the synthetic world (scripts/train_synthetic_clip.py, "
-            f"which saves with hnr_taichi.clip.save_clip), point $HNR_TAICHI_ASSETS at a folder "
+            f"which saves with hnr_taichi.clip.save_clip), point ${ASSETS_ENV} at a folder "
             f"holding clip/synthetic_clip.pt, or choose other weights: an open_clip tag such as "
             f"'ViT-B-32:openai', a checkpoint path, or 'random' (tests only)"
         )

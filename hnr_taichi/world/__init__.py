@@ -8,8 +8,9 @@ Quick start::
     pano = world.render_panorama(start, heading=0.0)  # rgb [12, 224, 224, 3], depth [12, 224, 224]
 """
 
+from hnr_taichi.assets import assets_dir
 from hnr_taichi.world.agent import Action, Agent, AgentState, StepResult
-from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, assets_dir, load_catalog
+from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
 from hnr_taichi.world.houses import (
     Door,
     HouseObject,

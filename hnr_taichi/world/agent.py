@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from hnr_taichi.geometry import wrap_angle
 from hnr_taichi.world.navigation import OccupancyGrid
 
 __all__ = ["Action", "Agent", "AgentState", "StepResult"]
@@ -85,7 +86,7 @@ class Agent:
         self.forward_step = float(forward_step)
         self.turn_angle = math.radians(float(turn_angle_deg))
         self._xy = p[:2].copy()
-        self._heading = _wrap(float(heading))
+        self._heading = wrap_angle(float(heading))
         self.stopped = False
         self.n_steps = 0
         dist = ndimage.distance_transform_edt(grid.navigable)
@@ -124,7 +125,7 @@ class Agent:
         if not self.grid.is_navigable(p):
             raise ValueError(f"position: expected a navigable point, got {p.tolist()}")
         self._xy = p[:2].copy()
-        self._heading = _wrap(float(heading))
+        self._heading = wrap_angle(float(heading))
 
     def step(self, action: Action | int) -> StepResult:
         """Apply one action. Raises ValueError for unknown actions or after STOP."""
@@ -140,9 +141,9 @@ class Agent:
         if a == Action.STOP:
             self.stopped = True
         elif a == Action.TURN_LEFT:
-            self._heading = _wrap(self._heading + self.turn_angle)
+            self._heading = wrap_angle(self._heading + self.turn_angle)
         elif a == Action.TURN_RIGHT:
-            self._heading = _wrap(self._heading - self.turn_angle)
+            self._heading = wrap_angle(self._heading - self.turn_angle)
         else:
             delta = self.forward_step * np.array([math.cos(self._heading), math.sin(self._heading)])
             self._xy, collided = self._try_step(self._xy, delta)
@@ -181,7 +182,3 @@ class Agent:
         if float(np.linalg.norm(rest)) > 1e-6:
             p, _ = self._advance(p, rest)
         return p, True
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from hnr_taichi.assets import assets_dir
 from hnr_taichi.world.furniture import FURNITURE_SHAPES
 
-__all__ = ["ROOM_TYPES", "Catalog", "Category", "assets_dir", "load_catalog"]
+__all__ = ["ROOM_TYPES", "Catalog", "Category", "load_catalog"]
 
 logger = logging.getLogger(__name__)
 
@@ -26,14 +26,6 @@ ROOM_TYPES: tuple[str, ...] = (
     "hallway",
 )
 SHAPES: tuple[str, ...] = FURNITURE_SHAPES
-
-
-def assets_dir() -> Path:
-    """The project's ``assets/`` folder (``$HNR_ASSETS`` overrides)."""
-    env = os.environ.get("HNR_ASSETS")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "assets"
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from hnr_taichi.assets import assets_dir
 from vln_policy.agent import VARIANTS, AgentConfig, NavigationModels
 
 __all__ = [
@@ -29,7 +30,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
+ASSETS = assets_dir()  # $HNR_TAICHI_ASSETS, the checkout or the installed copy
 DEFAULT_EPISODES = ASSETS / "episodes" / "val_unseen.json.gz"
 DEFAULT_GROUND_TRUTH = ASSETS / "episodes" / "val_unseen_gt.json.gz"
 DEFAULT_HOUSES = ASSETS / "episodes" / "houses"

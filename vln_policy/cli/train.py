@@ -9,7 +9,8 @@ Examples::
     vln-train waypoints --out runs/waypoints
 
 Every field of `PolicyTrainConfig` / `WaypointTrainConfig` is an option (``--field-name``).
-Runs resume from ``<out>/checkpoint.pt`` (``--no-resume`` to start over).
+Runs continue from ``<out>/checkpoint.pt`` when it exists; ``--resume`` requires it (a missing
+checkpoint is an error naming it, exit status 2), ``--no-resume`` starts over.
 """
 
 from __future__ import annotations
@@ -48,8 +49,9 @@ def _add_fields(p: argparse.ArgumentParser, cls: type) -> None:
         if typing.get_origin(base) is tuple or base is tuple:
             kw.update(nargs="+", type=str)
         elif base is bool:
-            if f.name == "resume":
-                p.add_argument("--no-resume", dest="resume", action="store_false")
+            if f.name == "resume":  # three states: None (the default) resumes when it can
+                p.add_argument("--resume", dest="resume", action="store_true", default=None)
+                p.add_argument("--no-resume", dest="resume", action="store_false", default=None)
                 continue
             if f.name == "progress":
                 p.add_argument("--no-progress", dest="progress", action="store_false")

@@ -15,7 +15,8 @@ Conversions::
     world_yaw = habitat_angle + pi / 2  habitat_angle = world_yaw - pi / 2
 
 where ``habitat_angle`` is the angle of the rotation about habitat +y. Habitat's forward
-direction -z_h is world +y (yaw pi/2), hence the offset. Yaws are wrapped to ``[-pi, pi)``.
+direction -z_h is world +y (yaw pi/2), hence the offset. Yaws are wrapped to ``[-pi, pi)``
+(:func:`hnr_taichi.geometry.wrap_angle`).
 
 World-frame episode files (written by this project) store the start heading as a quaternion
 ``[x, y, z, w]`` of a rotation by ``yaw`` about world +z; `world_quaternion_to_yaw` and
@@ -30,18 +31,13 @@ import numpy as np
 import torch
 
 from hnr_taichi import geometry
+from hnr_taichi.geometry import wrap_angle
 
 QUATERNION_NORM_TOLERANCE = 1e-3
 """Allowed deviation of a heading quaternion's norm from 1 (it is normalised afterwards)."""
 
 YAW_ONLY_TOLERANCE = 1e-4
 """Allowed magnitude of the off-axis components of a normalised yaw quaternion."""
-
-
-def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
-    """Wrap an angle (radians) to ``[-pi, pi)``."""
-    wrapped = (np.asarray(angle, dtype=np.float64) + math.pi) % (2.0 * math.pi) - math.pi
-    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 
 def _as_positions(name: str, position: object) -> np.ndarray:

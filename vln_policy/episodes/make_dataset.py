@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from hnr_taichi.files import atomic_write_bytes
+from hnr_taichi.provenance import git_revision, read_versions
 from hnr_taichi.world import World, generate_house
 from vln_policy.episodes.generator import GeneratorConfig, generate_split, house_name
 from vln_policy.episodes.r2r import write_episodes, write_ground_truth
@@ -103,38 +104,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _versions() -> dict[str, str]:
-    import numpy
-
-    out = {"python": sys.version.split()[0], "numpy": numpy.__version__}
-    try:
-        from importlib.metadata import version
-
-        out["hnr-taichi"] = version("hnr-taichi")
-    except Exception:  # noqa: BLE001 - not installed as a distribution
-        pass
-    return out
-
-
-def _git_revision() -> str | None:
-    """The checkout's commit, read from ``.git`` files (no git process), or None."""
-    root = Path(__file__).resolve().parents[2] / ".git"
-    try:
-        head = (root / "HEAD").read_text().strip()
-        if head.startswith("ref: "):
-            ref = root / head[5:]
-            if ref.is_file():
-                return ref.read_text().strip()
-            packed = root / "packed-refs"
-            for line in packed.read_text().splitlines() if packed.is_file() else []:
-                if line.endswith(" " + head[5:]):
-                    return line.split()[0]
-            return None
-        return head
-    except OSError:
-        return None
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Generate the requested splits; returns the exit status."""
     args = build_parser().parse_args(argv)
@@ -194,8 +163,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "house_seeds": seeds,
             "scenes": [w.name for w in worlds],
             "stats": stats,
-            "versions": _versions(),
-            "git_revision": _git_revision(),
+            "versions": read_versions(),
+            "git_revision": git_revision(),
         }
         atomic_write_bytes(
             out / f"{split}_manifest.json", (json.dumps(manifest, indent=1) + "\n").encode()
