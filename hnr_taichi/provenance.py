@@ -1,6 +1,7 @@
 """Provenance of a run: versions, git revision, the run folder's files and the resume rule.
 
-- :func:`read_versions`: python, platform, hnr_taichi and the dependencies' versions.
+- :func:`read_versions`: python, platform, hnr_taichi and the dependencies' versions;
+  :func:`machine_versions` adds the CPU (and GPU) and the benchmarks' peer libraries.
 - :func:`git_revision`: ``git rev-parse HEAD`` of the checkout the package runs from, or None.
 - :func:`write_run_files`: a run folder's ``config.json`` (what the run was configured with)
   and ``versions.json`` (versions, git revision, command line, threads and run-specific
@@ -30,7 +31,14 @@ import torch
 
 from .files import atomic_write_bytes
 
-__all__ = ["git_revision", "read_versions", "resume_checkpoint", "write_run_files"]
+__all__ = [
+    "cpu_name",
+    "git_revision",
+    "machine_versions",
+    "read_versions",
+    "resume_checkpoint",
+    "write_run_files",
+]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 _VERSIONED = ("numpy", "open_clip_torch", "taichi", "open3d", "trimesh")
@@ -48,6 +56,30 @@ def read_versions() -> dict[str, str]:
         found = _dist_version(dist)
         if found is not None:
             versions[dist] = found
+    return versions
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else ``platform.processor()``."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_versions() -> dict[str, str]:
+    """:func:`read_versions` plus what a benchmark row needs: the CPU, the GPU when torch sees
+    one, and the peer libraries (scipy, scikit-learn; "missing" when not installed)."""
+    versions = read_versions()
+    versions["cpu"] = cpu_name()
+    for dist in ("scipy", "scikit-learn"):
+        versions[dist] = _dist_version(dist) or "missing"
+    if torch.cuda.is_available():
+        versions["cuda_device"] = torch.cuda.get_device_name(0)
     return versions
 
 

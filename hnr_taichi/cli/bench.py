@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -23,44 +22,7 @@ import numpy as np
 import torch
 
 from hnr_taichi.files import atomic_open, atomic_write_json
-
-
-def _versions() -> dict[str, str]:
-    import scipy
-
-    import hnr_taichi
-
-    out = {
-        "hnr_taichi": hnr_taichi.__version__,
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "python": platform.python_version(),
-        "cpu": _cpu_name(),
-    }
-    try:
-        import taichi
-
-        out["taichi"] = ".".join(map(str, taichi.__version__))
-    except Exception:  # pragma: no cover - reporting only
-        pass
-    for mod in ("open3d", "sklearn"):
-        try:
-            out[mod] = __import__(mod).__version__
-        except Exception:
-            out[mod] = "missing"
-    return out
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+from hnr_taichi.provenance import machine_versions
 
 
 def _time(fn: Callable[[], object], repeats: int) -> dict[str, float]:
@@ -89,7 +51,8 @@ class Bench:
         self.rows: list[dict] = []
         self.repeats = repeats
         self.threads = threads
-        self.versions = _versions()
+        self.versions = machine_versions()
+        self._bandwidth: tuple[dict[str, float], int, float] | None = None
 
     def add(self, op: str, workload: str, method: str, sizes: dict, timing: dict, **extra) -> dict:
         row = {
@@ -227,6 +190,35 @@ def bench_knn(
         "taichi build+query",
         sizes,
         _time(lambda: ht.radius_knn(ht.build_hash_grid(pts, cell), queries, k, radius), b.repeats),
+        layout=grid.layout,
+    )
+    # launch overhead: the same calls on 8 points and 8 queries
+    tiny_p, tiny_q = pts[:8].contiguous(), queries[:8].contiguous()
+    launch = b.add(
+        "radius_knn",
+        f"{name} (launch overhead)",
+        "taichi build+query, 8 points and 8 queries",
+        {**sizes, "n_points": 8, "n_queries": 8},
+        _time(
+            lambda: ht.radius_knn(ht.build_hash_grid(tiny_p, cell), tiny_q, k, radius),
+            max(b.repeats, 25),
+        ),
+    )
+    tcopy, copy_bytes, gbs = memory_bandwidth(b, "radius_knn")
+    moved = knn_bytes(pts.shape[0], queries.shape[0], k, pts.element_size())
+    scale = moved / copy_bytes
+    floor = b.add(
+        "radius_knn",
+        name,
+        f"bytes-moved floor of build+query ({moved / 1e6:.1f} MB)",
+        {**sizes, "bytes": moved},
+        {key: v * scale if key.endswith("_ms") else v for key, v in tcopy.items()},
+        bandwidth_gbs=gbs,
+    )
+    total.update(
+        floor_ms=floor["median_ms"],
+        over_floor=total["median_ms"] / floor["median_ms"],
+        launch_overhead_ms=launch["median_ms"],
     )
     if not peers:
         return
@@ -307,6 +299,87 @@ def bench_knn(
         tref,
         agree=_agree(ours_idx[: len(sub)], ref.idx.numpy()),
     )
+
+
+def memory_bandwidth(b: Bench, op: str) -> tuple[dict[str, float], int, float]:
+    """The timing of a torch copy of a 128 MiB tensor, its bytes (read + written) and GB/s,
+    measured once per run (a row under ``op`` the first time)."""
+    if b._bandwidth is not None:
+        return b._bandwidth
+    src = torch.rand(32 * 2**20)
+    dst = torch.empty_like(src)
+    copy_bytes = 2 * src.numel() * src.element_size()
+    tcopy = _time(lambda: dst.copy_(src), b.repeats)
+    gbs = copy_bytes / (tcopy["median_ms"] * 1e-3) / 1e9
+    b.add(
+        op,
+        "memory bandwidth",
+        f"torch copy of a {copy_bytes // 2**21} MiB tensor (bytes read + written)",
+        {"bytes": copy_bytes},
+        tcopy,
+        bandwidth_gbs=gbs,
+    )
+    b._bandwidth = (tcopy, copy_bytes, gbs)
+    return b._bandwidth
+
+
+def knn_bytes(n_points: int, n_queries: int, k: int, elem: int) -> int:
+    """Bytes that a build + query must move at least: the points and queries read once, the
+    sorted points written once, and the results (int64 index, distance per neighbour, int64
+    count per query) written once."""
+    return n_points * 3 * elem * 2 + n_queries * (3 * elem + k * (8 + elem) + 8)
+
+
+def bench_knn_batched(
+    b: Bench, name: str, clouds: list[torch.Tensor], queries: list[torch.Tensor], k: int,
+    radius: float, cell: float,
+) -> None:  # fmt: skip
+    """One build and one query launch for a batch of clouds against a build and a query per
+    cloud (the environments of a training batch, each with its own feature cloud)."""
+    import hnr_taichi as ht
+    from hnr_taichi import reference
+
+    n_b = len(clouds)
+    plen = torch.tensor([len(c) for c in clouds])
+    qlen = torch.tensor([len(q) for q in queries])
+    pad_p = torch.zeros(n_b, int(plen.max()), 3)
+    pad_q = torch.zeros(n_b, int(qlen.max()), 3)
+    for i, (c, q) in enumerate(zip(clouds, queries, strict=True)):
+        pad_p[i, : len(c)], pad_q[i, : len(q)] = c, q
+    sizes = {
+        "batch": n_b,
+        "n_points": int(plen.sum()),
+        "n_queries": int(qlen.sum()),
+        "k": k,
+        "radius": radius,
+        "cell_size": cell,
+    }
+
+    def per_cloud():
+        return [
+            ht.radius_knn(ht.build_hash_grid(c, cell), q, k, radius)
+            for c, q in zip(clouds, queries, strict=True)
+        ]
+
+    def batched():
+        grid = ht.build_batched_grid(pad_p, cell, plen)
+        return ht.radius_knn_batched(grid, pad_q, k, radius, qlen)
+
+    out = batched()
+    ref = reference.radius_knn_batched(pad_p[:2], pad_q[:2], k, radius, plen[:2], qlen[:2])
+    agree = _agree(out.idx[:2].reshape(-1, k).numpy(), ref.idx.reshape(-1, k).numpy())
+    loop = b.add(
+        "radius_knn", name, f"taichi {n_b} x (build+query)", sizes, _time(per_cloud, b.repeats)
+    )
+    row = b.add(
+        "radius_knn",
+        name,
+        "taichi batched build+query (one launch each)",
+        sizes,
+        _time(batched, b.repeats),
+        agree=agree,
+    )
+    loop["speedup_taichi"] = loop["median_ms"] / row["median_ms"]
 
 
 def composite_bytes(
@@ -390,19 +463,7 @@ def bench_composite(b: Bench, n_rays: int, n_samples: int, c: int) -> None:
         )
     # bytes-moved floor: the bytes forward + backward must move over the bandwidth of a
     # torch copy of a large tensor (bytes read + written), measured in this run
-    src = torch.rand(32 * 2**20)
-    dst = torch.empty_like(src)
-    copy_bytes = 2 * src.numel() * src.element_size()
-    tcopy = _time(lambda: dst.copy_(src), b.repeats)
-    gbs = copy_bytes / (tcopy["median_ms"] * 1e-3) / 1e9
-    b.add(
-        "composite",
-        "memory bandwidth",
-        f"torch copy of a {copy_bytes // 2**21} MiB tensor (bytes read + written)",
-        {"bytes": copy_bytes},
-        tcopy,
-        bandwidth_gbs=gbs,
-    )
+    tcopy, copy_bytes, gbs = memory_bandwidth(b, "composite")
     moved = composite_bytes(n, n_rays, c, 4, x[3].element_size(), ("values", "depth"))
     scale = moved["total"] / copy_bytes
     floor = b.add(
@@ -672,6 +733,20 @@ def main(argv: list[str] | None = None) -> int:
             peers=True,
             sklearn_peer=False,
             ref_subset=64 if args.quick else 128,
+        )
+        # a training batch: 16 environments, each its own 3,000-point feature cloud and the
+        # samples of 4 x 12 future views of 7 x 7 rays
+        n_env = 4 if args.quick else 16
+        o48, d48 = workloads.panorama_rays(n_views=48, grid=7)
+        q48 = _ray_queries(o48, d48, 16)
+        bench_knn_batched(
+            b,
+            f"{n_env} feature clouds 3k",
+            [workloads.indoor_cloud(3000, seed=10 + e) for e in range(n_env)],
+            [q48 + 0.01 * e for e in range(n_env)],
+            4,
+            1.0,
+            1.0,
         )
     if "composite" in parts:
         bench_composite(b, 512 if args.quick else 4096, 256, 3)

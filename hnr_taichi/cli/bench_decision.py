@@ -282,9 +282,9 @@ def main(argv: list[str] | None = None) -> int:
         "rows": rows,
         "argv": ["hnr-bench", "--decision", *args_in],
     }
-    from .bench_model import _versions
+    from ..provenance import machine_versions
 
-    report["versions"] = _versions()
+    report["versions"] = machine_versions()
     atomic_write_json(args.out, report, indent=1)
     print(f"wrote {args.out}")
     return 0

@@ -26,7 +26,6 @@ import argparse
 import dataclasses
 import math
 import os
-import platform
 import statistics
 import sys
 import time
@@ -36,35 +35,9 @@ from typing import Any
 import torch
 
 from ..files import atomic_write_json
+from ..provenance import machine_versions
 
 VARIANTS = ("exact", "cap8", "ert", "dense")
-
-
-def _versions() -> dict[str, str]:
-    import hnr_taichi
-
-    from .bench import _cpu_name
-
-    out = {
-        "hnr_taichi": hnr_taichi.__version__,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "cpu": _cpu_name(),
-    }
-    try:
-        from importlib import metadata
-
-        out["taichi"] = metadata.version("taichi")
-        for dist, key in (("scipy", "scipy"), ("scikit-learn", "sklearn")):
-            try:
-                out[key] = metadata.version(dist)
-            except metadata.PackageNotFoundError:
-                out[key] = "missing"
-    except Exception:  # pragma: no cover - reporting only
-        pass
-    if torch.cuda.is_available():
-        out["cuda_device"] = torch.cuda.get_device_name(0)
-    return out
 
 
 def _stats(times: list[float]) -> dict[str, float]:
@@ -559,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ht.init("cuda" if device.type == "cuda" else "cpu")
     load_start = os.getloadavg()[0]
-    versions = _versions()
+    versions = machine_versions()
     rows: list[dict[str, Any]] = []
     cloud, walk = house_cloud(args.steps, args.seed, device)
     poses = candidate_poses(walk, args.candidates, args.seed).to(device)
