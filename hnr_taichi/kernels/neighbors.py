@@ -132,7 +132,72 @@ def _gap_funcs(dtype: torch.dtype):
         gz = _axis_gap(sz, oz, cell, tol)
         return gx * gx + gy * gy + gz * gz
 
-    return _box_gap2, _cell_gap2
+    @ti.func
+    def _cell_chunks(
+        s: ti.i32,
+        stencil: ti.template(),
+        cell: ti.template(),
+        b: ti.i64,
+        geo: ti.template(),
+        offset: ti.template(),
+        p: ti.template(),
+        cell_size: dt,
+        lim: dt,
+        ftab: ti.template(),
+        itab: ti.template(),
+        o_chi: ti.i32,
+    ):
+        """The chunk range ``[c0, c1)`` of the stencil cell ``s`` of a query at ``p`` (in the
+        cell ``cell``, at ``offset`` = (ox, oy, oz, tol) inside it); empty when the cell or its
+        points' box is farther than ``lim``."""
+        sx = stencil[s, 0]
+        sy = stencil[s, 1]
+        sz = stencil[s, 2]
+        glb = _cell_gap2(sx, sy, sz, offset[0], offset[1], offset[2], cell_size, offset[3])
+        c0 = 0
+        c1 = 0
+        if glb <= lim:
+            slot = ti.cast(_slot(cell[0] + sx, cell[1] + sy, cell[2] + sz, b, geo), ti.i32)
+            c0 = itab[slot]
+            c1 = itab[slot + 1]
+            if c1 > c0:
+                if _box_gap2(ftab, 3 * slot, o_chi + 3 * slot, p[0], p[1], p[2]) > lim:
+                    c1 = c0
+        return ti.Vector([c0, c1])
+
+    @ti.func
+    def _query_cell(px: dt, py: dt, pz: dt, cell_size: dt):
+        """The query's cell, and its offset inside it with the rounding tolerance of
+        point-to-cell assignment (ox, oy, oz, tol): a memory-free bound on each stencil cell."""
+        fx = ti.floor(px / cell_size)
+        fy = ti.floor(py / cell_size)
+        fz = ti.floor(pz / cell_size)
+        tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
+        cell = ti.Vector([ti.cast(fx, ti.i64), ti.cast(fy, ti.i64), ti.cast(fz, ti.i64)])
+        offset = ti.Vector([px - fx * cell_size, py - fy * cell_size, pz - fz * cell_size, tol])
+        return cell, offset
+
+    return _box_gap2, _cell_chunks, _query_cell
+
+
+@ti.func
+def _next_offset(nmask: ti.i32, s: ti.i32, use_mask: ti.i32, n_st: ti.i32):
+    """The stencil walk's next step, (nmask, s, done): with the 27-cell stencil only the
+    neighbours flagged as occupied, by the set bits of the cell's mask (lowest = nearest
+    offset first); with a larger one every offset in turn."""
+    done = 0
+    if use_mask:
+        if nmask == 0:
+            done = 1
+        else:
+            low = nmask & (-nmask)
+            s = 31 - ti.math.clz(low)
+            nmask = nmask ^ low
+    else:
+        s += 1
+        if s >= n_st:
+            done = 1
+    return ti.Vector([nmask, s, done])
 
 
 @functools.cache
@@ -147,7 +212,7 @@ def _knn_kernel(dtype: torch.dtype, k: int):
     """
     ensure_init()
     dt = _TI_DTYPES[dtype]
-    _box_gap2, _cell_gap2 = _gap_funcs(dtype)
+    _box_gap2, _cell_chunks, _query_cell = _gap_funcs(dtype)
 
     @ti.func
     def _better(d: dt, i: ti.i32, d2: dt, i2: ti.i32) -> ti.i32:
@@ -220,90 +285,60 @@ def _knn_kernel(dtype: torch.dtype, k: int):
                         far = ti.max(far, dx * dx + dy * dy + dz * dz)
                 if full == 1 and far < bound:
                     bound = far
-                fx = ti.floor(px / cell_size)
-                fy = ti.floor(py / cell_size)
-                fz = ti.floor(pz / cell_size)
-                cx = ti.cast(fx, ti.i64)
-                cy = ti.cast(fy, ti.i64)
-                cz = ti.cast(fz, ti.i64)
-                # the query's offset inside its cell, for a memory-free bound on each stencil
-                # cell; tol covers the rounding of point-to-cell assignment
-                ox_ = px - fx * cell_size
-                oy_ = py - fy * cell_size
-                oz_ = pz - fz * cell_size
-                tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
-                # with the 27-cell stencil only neighbours flagged as occupied are visited, by
-                # iterating over the set bits of the cell's mask (lowest = nearest offset first)
+                p = ti.Vector([px, py, pz])
+                cell, offset = _query_cell(px, py, pz, cell_size)
                 nmask = 0
                 if use_mask:
-                    nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, b, geo), ti.i32)]
+                    nmask = itab[o_nm + ti.cast(_slot(cell[0], cell[1], cell[2], b, geo), ti.i32)]
                 bd = ti.Vector([inf] * k, dt=dt)
                 bi = ti.Vector([-1] * k, dt=ti.i32)
                 bj = ti.Vector([-1] * k, dt=ti.i32)
                 s = -1
                 while True:
-                    if use_mask:
-                        if nmask == 0:
-                            break
-                        low = nmask & (-nmask)
-                        s = 31 - ti.math.clz(low)
-                        nmask = nmask ^ low
-                    else:
-                        s += 1
-                        if s >= n_st:
-                            break
-                    sx = stencil[s, 0]
-                    sy = stencil[s, 1]
-                    sz = stencil[s, 2]
+                    step = _next_offset(nmask, s, use_mask, n_st)
+                    nmask = step[0]
+                    s = step[1]
+                    if step[2] == 1:
+                        break
                     lim = ti.min(bound, bd[k - 1])
-                    glb = _cell_gap2(sx, sy, sz, ox_, oy_, oz_, cell_size, tol)
-                    c0 = 0
-                    c1 = 0
-                    slot = 0
-                    if glb <= lim:
-                        slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, b, geo), ti.i32)
-                        c0 = itab[slot]
-                        c1 = itab[slot + 1]
-                    if c1 > c0:
-                        if _box_gap2(ftab, 3 * slot, o_chi + 3 * slot, px, py, pz) <= lim:
-                            for c in range(c0, c1):
-                                lim = ti.min(bound, bd[k - 1])
-                                lbc = _box_gap2(ftab, o_klo + 3 * c, o_khi + 3 * c, px, py, pz)
-                                if lbc <= lim:
-                                    for j in range(itab[o_co + c], itab[o_co + c + 1]):
-                                        dx = points[j, 0] - px
-                                        dy = points[j, 1] - py
-                                        dz = points[j, 2] - pz
-                                        d = dx * dx + dy * dy + dz * dz
-                                        if batched != 0 and dense == 0:
-                                            if itab[o_pb + j] != b:  # a colliding cloud
-                                                d = inf
-                                        if d <= bound:
-                                            i = itab[o_ord + j]
-                                            if _better(d, i, bd[k - 1], bi[k - 1]):
-                                                # a hash collision can bring a cell twice
-                                                dup = 0
-                                                if dense == 0:
-                                                    for m in ti.static(range(k)):
-                                                        if bi[m] == i:
-                                                            dup = 1
-                                                if dup == 0:
-                                                    bd[k - 1] = d
-                                                    bi[k - 1] = i
-                                                    bj[k - 1] = j
-                                                    for m in ti.static(range(k - 1, 0, -1)):
-                                                        if _better(
-                                                            bd[m], bi[m], bd[m - 1], bi[m - 1]
-                                                        ):
-                                                            td = bd[m]
-                                                            bd[m] = bd[m - 1]
-                                                            bd[m - 1] = td
-                                                            t_i = bi[m]
-                                                            bi[m] = bi[m - 1]
-                                                            bi[m - 1] = t_i
-                                                            t_j = bj[m]
-                                                            bj[m] = bj[m - 1]
-                                                            bj[m - 1] = t_j
+                    rng = _cell_chunks(
+                        s, stencil, cell, b, geo, offset, p, cell_size, lim, ftab, itab, o_chi
+                    )
+                    for c in range(rng[0], rng[1]):
+                        lim = ti.min(bound, bd[k - 1])
+                        if _box_gap2(ftab, o_klo + 3 * c, o_khi + 3 * c, px, py, pz) <= lim:
+                            for j in range(itab[o_co + c], itab[o_co + c + 1]):
+                                dx = points[j, 0] - px
+                                dy = points[j, 1] - py
+                                dz = points[j, 2] - pz
+                                d = dx * dx + dy * dy + dz * dz
+                                if batched != 0 and dense == 0:
+                                    if itab[o_pb + j] != b:  # a colliding cloud's point
+                                        d = inf
+                                if d <= bound:
+                                    i = itab[o_ord + j]
+                                    if _better(d, i, bd[k - 1], bi[k - 1]):
+                                        # a hash collision can bring a cell twice
+                                        dup = 0
+                                        if dense == 0:
+                                            for m in ti.static(range(k)):
+                                                if bi[m] == i:
+                                                    dup = 1
+                                        if dup == 0:
+                                            bd[k - 1] = d
+                                            bi[k - 1] = i
+                                            bj[k - 1] = j
+                                            for m in ti.static(range(k - 1, 0, -1)):
+                                                if _better(bd[m], bi[m], bd[m - 1], bi[m - 1]):
+                                                    td = bd[m]
+                                                    bd[m] = bd[m - 1]
+                                                    bd[m - 1] = td
+                                                    t_i = bi[m]
+                                                    bi[m] = bi[m - 1]
+                                                    bi[m - 1] = t_i
+                                                    t_j = bj[m]
+                                                    bj[m] = bj[m - 1]
+                                                    bj[m - 1] = t_j
                 count = 0
                 base = 0  # indices into the query's own cloud
                 if batched != 0:
@@ -331,7 +366,7 @@ def _occupied_kernel(dtype: torch.dtype):
     samples it would drop."""
     ensure_init()
     dt = _TI_DTYPES[dtype]
-    _box_gap2, _cell_gap2 = _gap_funcs(dtype)
+    _box_gap2, _cell_chunks, _query_cell = _gap_funcs(dtype)
 
     @ti.func
     def _occupied(
@@ -352,58 +387,35 @@ def _occupied_kernel(dtype: torch.dtype):
         o_khi = offsets[2]
         o_co = offsets[3]
         o_nm = offsets[4]
-        fx = ti.floor(px / cell_size)
-        fy = ti.floor(py / cell_size)
-        fz = ti.floor(pz / cell_size)
-        cx = ti.cast(fx, ti.i64)
-        cy = ti.cast(fy, ti.i64)
-        cz = ti.cast(fz, ti.i64)
-        ox = px - fx * cell_size
-        oy = py - fy * cell_size
-        oz = pz - fz * cell_size
-        tol = ti.cast(1e-6, dt) * (ti.abs(px) + ti.abs(py) + ti.abs(pz) + cell_size)
+        p = ti.Vector([px, py, pz])
+        cell, offset = _query_cell(px, py, pz, cell_size)
         n_st = stencil.shape[0]
         use_mask = n_st == 27
         nmask = 0
         if use_mask:
-            nmask = itab[o_nm + ti.cast(_slot(cx, cy, cz, 0, geo), ti.i32)]
+            nmask = itab[o_nm + ti.cast(_slot(cell[0], cell[1], cell[2], 0, geo), ti.i32)]
         found = 0
         s = -1
         while True:
-            if use_mask:
-                if nmask == 0:
-                    break
-                low = nmask & (-nmask)
-                s = 31 - ti.math.clz(low)
-                nmask = nmask ^ low
-            else:
-                s += 1
-                if s >= n_st:
-                    break
-            sx = stencil[s, 0]
-            sy = stencil[s, 1]
-            sz = stencil[s, 2]
-            glb = _cell_gap2(sx, sy, sz, ox, oy, oz, cell_size, tol)
-            c0 = 0
-            c1 = 0
-            slot = 0
-            if glb <= r2:
-                slot = ti.cast(_slot(cx + sx, cy + sy, cz + sz, 0, geo), ti.i32)
-                c0 = itab[slot]
-                c1 = itab[slot + 1]
-            if c1 > c0:
-                if _box_gap2(ftab, 3 * slot, o_chi + 3 * slot, px, py, pz) <= r2:
-                    for c in range(c0, c1):
-                        if _box_gap2(ftab, o_klo + 3 * c, o_khi + 3 * c, px, py, pz) <= r2:
-                            for j in range(itab[o_co + c], itab[o_co + c + 1]):
-                                dx = points[j, 0] - px
-                                dy = points[j, 1] - py
-                                dz = points[j, 2] - pz
-                                if dx * dx + dy * dy + dz * dz <= r2:
-                                    found = 1
-                                    break
-                        if found == 1:
+            step = _next_offset(nmask, s, use_mask, n_st)
+            nmask = step[0]
+            s = step[1]
+            if step[2] == 1:
+                break
+            rng = _cell_chunks(
+                s, stencil, cell, 0, geo, offset, p, cell_size, r2, ftab, itab, o_chi
+            )
+            for c in range(rng[0], rng[1]):
+                if _box_gap2(ftab, o_klo + 3 * c, o_khi + 3 * c, px, py, pz) <= r2:
+                    for j in range(itab[o_co + c], itab[o_co + c + 1]):
+                        dx = points[j, 0] - px
+                        dy = points[j, 1] - py
+                        dz = points[j, 2] - pz
+                        if dx * dx + dy * dy + dz * dz <= r2:
+                            found = 1
                             break
+                if found == 1:
+                    break
             if found == 1:
                 break
         return found
