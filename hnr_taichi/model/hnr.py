@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 from pathlib import Path
@@ -175,6 +176,41 @@ class HNR(nn.Module):
         if not self._bf16():
             return contextlib.nullcontext()
         return torch.autocast(self._device.type, dtype=torch.bfloat16)
+
+    def with_k_neighbors(self, k: int) -> HNR:
+        """A copy of this model that uses only the ``k <= K`` nearest features at inference
+        (``K = cfg.k_neighbors``, the number it was trained with); ``self`` when ``k == K``.
+
+        The slots ``k + 1 .. K`` of the trained model are treated as missing neighbours: their
+        contribution to the first layer (the learned "missing" embedding through their weight
+        columns) is folded into the bias, so the copy computes exactly what the trained model
+        computes when only ``k`` features lie within the radius. ``k > K`` needs a model
+        trained with that K.
+
+        Raises:
+            ValueError: ``k`` is not in ``[1, K]``.
+        """
+        big = self.cfg.k_neighbors
+        if not 1 <= k <= big:
+            raise ValueError(f"k: expected 1 <= k <= {big} (the model's K), got {k}")
+        if k == big:
+            return self
+        cfg = dataclasses.replace(self.cfg, k_neighbors=k)
+        small = HNR(cfg).to(self._dtype)
+        state = {key: value.clone() for key, value in self.state_dict().items()}
+        d = self.cfg.feature_dim
+        for layer, encoder in (
+            ("feature_mlp.input", "neighbor_encoder"),
+            ("rgbd_mlp.feature_input", "rgbd_encoder"),
+        ):
+            w = state[f"{layer}.weight"]  # [width, K * D]
+            missing = state[f"{encoder}.missing"]  # [D]
+            drop = w[:, k * d :].reshape(w.shape[0], big - k, d)
+            state[f"{layer}.bias"] = state[f"{layer}.bias"] + (drop @ missing).sum(1)
+            state[f"{layer}.weight"] = w[:, : k * d].contiguous()
+        small.load_state_dict(state)
+        small.set_precision(self.precision)
+        return small.eval()
 
     def prepare(self, cloud: FeatureCloud, grid: HashGrid | None = None) -> PreparedCloud:
         """The cloud cast to the model's dtype / device with its grid (reusable across calls)."""
