@@ -1,4 +1,4 @@
-"""Decision benchmark (``hnr-bench --decision``): seconds per HNR-lookahead decision.
+"""Decision benchmark (``hnr-bench decision``): seconds per HNR-lookahead decision.
 
 What one decision of the HNR-lookahead agent spends on HNR, measured on a real episode state:
 a held-out house, ``--observed`` panoramas walked along a shortest path, CLIP-encoded (the
@@ -139,9 +139,7 @@ def _decision(model, waypoints, state, depth_resolution: int, timer) -> dict[str
 
 def main(argv: list[str] | None = None) -> int:
     args_in = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(
-        prog="hnr-bench --decision", description=__doc__.split("\n")[0]
-    )
+    parser = argparse.ArgumentParser(prog="hnr-bench decision", description=__doc__.split("\n")[0])
     parser.add_argument(
         "--checkpoint", type=Path, default=None, help="HNR checkpoint (default: shipped)"
     )
@@ -183,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
             if getattr(args, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')}: expected an int >= 1")
     except ValueError as exc:
-        print(f"hnr-bench --decision: {exc}", file=sys.stderr)
+        print(f"hnr-bench decision: {exc}", file=sys.stderr)
         return 2
 
     torch.set_num_threads(args.threads)
@@ -209,10 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         setup_s = time.perf_counter() - t0
         base = HNR.load(ckpt).eval()
     except (OSError, ValueError, RuntimeError) as exc:
-        print(f"hnr-bench --decision: {exc}", file=sys.stderr)
+        print(f"hnr-bench decision: {exc}", file=sys.stderr)
         return 1
     if "bf16" in dtypes and not bf16_supported("cpu"):
-        print("hnr-bench --decision: this CPU has no bf16 matrix units; bf16 rows skipped")
+        print("hnr-bench decision: this CPU has no bf16 matrix units; bf16 rows skipped")
         dtypes = [d for d in dtypes if d != "bf16"] or ["fp32"]
 
     def model_for(rule: str, cap: int | None, dtype: str) -> HNR:

@@ -1,4 +1,4 @@
-"""Kernel benchmark (``hnr-bench``): the project's ops against peers on HNR-shaped workloads.
+"""Kernel benchmark (``hnr-bench kernels``): the ops against peers on HNR-shaped workloads.
 
 Writes JSON rows (op, workload, sizes, backend, versions, median and spread over repeats,
 first-call time separately, agreement with the peer) and prints a table. CPU backend; the
@@ -10,40 +10,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hnr_taichi.files import atomic_open, atomic_write_json
+from hnr_taichi.files import atomic_write_json
 from hnr_taichi.provenance import machine_versions
 
-
-def _time(fn: Callable[[], object], repeats: int) -> dict[str, float]:
-    t0 = time.perf_counter()
-    fn()
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    ts.sort()
-    q1 = ts[len(ts) // 4]
-    q3 = ts[(3 * len(ts)) // 4]
-    return {
-        "median_ms": 1e3 * statistics.median(ts),
-        "min_ms": 1e3 * ts[0],
-        "iqr_ms": 1e3 * (q3 - q1),
-        "first_call_ms": 1e3 * first,
-        "repeats": repeats,
-    }
+from .bench_common import (
+    agree,
+    ckdtree_query,
+    sklearn_neighbors,
+    sklearn_query,
+    time_call,
+    write_text,
+)
 
 
 class Bench:
@@ -84,66 +69,6 @@ def _ray_queries(origins, directions, n_samples, far=10.0):
     return (origins[:, None] + t[None, :, None] * directions[:, None]).reshape(-1, 3).contiguous()
 
 
-def _agree(idx_a: np.ndarray, idx_b: np.ndarray) -> float:
-    return float((idx_a == idx_b).all(axis=1).mean())
-
-
-def agree_as_sets(
-    idx_a: np.ndarray,
-    idx_b: np.ndarray,
-    dist_a: np.ndarray | None = None,
-    dist_b: np.ndarray | None = None,
-    rtol: float = 1e-5,
-) -> dict[str, float]:
-    """Agreement of two ``[n_queries, k]`` neighbour index arrays (-1 = missing).
-
-    ``sets``: fraction of queries whose index sets are identical (order ignored). With both
-    distance arrays (inf = missing), ``ties_aside`` also counts as agreeing the queries whose
-    sorted distances match within ``rtol`` (a different point at the same distance: a tie at
-    the k-th place, or a point on the radius whose float32 and float64 distances straddle it).
-    """
-    a, b = np.sort(idx_a, axis=1), np.sort(idx_b, axis=1)
-    same = (a == b).all(axis=1)
-    out = {"sets": float(same.mean()) if len(same) else 1.0}
-    if dist_a is not None and dist_b is not None:
-        da, db = np.sort(dist_a, axis=1), np.sort(dist_b, axis=1)
-        fin = np.isfinite(da) & np.isfinite(db)
-        gap = np.abs(np.where(fin, da, 0.0) - np.where(fin, db, 0.0))
-        close = np.where(fin, gap <= rtol * np.maximum(np.abs(db), 1e-12), da == db)
-        tie = same | close.all(axis=1)
-        out["ties_aside"] = float(tie.mean()) if len(tie) else 1.0
-    return out
-
-
-def ckdtree_query(
-    tree, queries: np.ndarray, k: int, radius: float, workers: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest points within ``radius`` from a ``scipy.spatial.cKDTree``.
-
-    Returns ``(idx [n_queries, k], dist [n_queries, k])`` padded as :func:`radius_knn` pads
-    (-1 and inf), from ``tree.query(queries, k=k, distance_upper_bound=radius, workers=...)``.
-    """
-    d, i = tree.query(queries, k=k, distance_upper_bound=radius, workers=workers)
-    d = np.asarray(d).reshape(len(queries), k)
-    i = np.where(np.isfinite(d), np.asarray(i).reshape(len(queries), k), -1)
-    return i, d
-
-
-def sklearn_neighbors(points: np.ndarray, k: int, n_jobs: int):
-    """A fitted ``sklearn.neighbors.NearestNeighbors`` (kd_tree) for :func:`sklearn_query`."""
-    from sklearn.neighbors import NearestNeighbors
-
-    return NearestNeighbors(n_neighbors=k, algorithm="kd_tree", n_jobs=n_jobs).fit(points)
-
-
-def sklearn_query(nn, queries: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """K-within-R from a fitted NearestNeighbors: ``kneighbors`` then entries beyond
-    ``radius`` set to -1 / inf (the same result as :func:`ckdtree_query`)."""
-    dd, ii = nn.kneighbors(queries)
-    inside = dd <= radius
-    return np.where(inside, ii, -1), np.where(inside, dd, np.inf)
-
-
 def bench_knn(
     b: Bench,
     name: str,
@@ -175,21 +100,23 @@ def bench_knn(
         name,
         "taichi",
         sizes,
-        _time(lambda: ht.build_hash_grid(pts, cell), b.repeats),
+        time_call(lambda: ht.build_hash_grid(pts, cell), b.repeats),
     )
     b.add(
         "radius_knn",
         name,
         "taichi query",
         sizes,
-        _time(lambda: ht.radius_knn(grid, queries, k, radius), b.repeats),
+        time_call(lambda: ht.radius_knn(grid, queries, k, radius), b.repeats),
     )
     total = b.add(
         "radius_knn",
         name,
         "taichi build+query",
         sizes,
-        _time(lambda: ht.radius_knn(ht.build_hash_grid(pts, cell), queries, k, radius), b.repeats),
+        time_call(
+            lambda: ht.radius_knn(ht.build_hash_grid(pts, cell), queries, k, radius), b.repeats
+        ),
         layout=grid.layout,
     )
     # launch overhead: the same calls on 8 points and 8 queries
@@ -199,7 +126,7 @@ def bench_knn(
         f"{name} (launch overhead)",
         "taichi build+query, 8 points and 8 queries",
         {**sizes, "n_points": 8, "n_queries": 8},
-        _time(
+        time_call(
             lambda: ht.radius_knn(ht.build_hash_grid(tiny_p, cell), tiny_q, k, radius),
             max(b.repeats, 25),
         ),
@@ -235,8 +162,8 @@ def bench_knn(
         name,
         "scipy cKDTree build+query",
         sizes,
-        _time(ckd, b.repeats),
-        agree=_agree(ours_idx, i),
+        time_call(ckd, b.repeats),
+        agree=agree(ours_idx, i),
     )
     row["speedup_taichi"] = row["median_ms"] / total["median_ms"]
     tree = cKDTree(pn)
@@ -245,7 +172,7 @@ def bench_knn(
         name,
         "scipy cKDTree query",
         sizes,
-        _time(lambda: ckdtree_query(tree, qn, k, radius, b.threads), b.repeats),
+        time_call(lambda: ckdtree_query(tree, qn, k, radius, b.threads), b.repeats),
     )
     try:
         import open3d as o3d
@@ -264,8 +191,8 @@ def bench_knn(
             name,
             "open3d hybrid build+query",
             sizes,
-            _time(o3d_run, max(1, b.repeats // 2)),
-            agree=_agree(ours_idx, oi),
+            time_call(o3d_run, max(1, b.repeats // 2)),
+            agree=agree(ours_idx, oi),
         )
         row["speedup_taichi"] = row["median_ms"] / total["median_ms"]
     except Exception as exc:  # pragma: no cover - reporting only
@@ -282,22 +209,22 @@ def bench_knn(
                 name,
                 "sklearn kd_tree build+query",
                 sizes,
-                _time(skl, 1),
-                agree=_agree(ours_idx, si),
+                time_call(skl, 1),
+                agree=agree(ours_idx, si),
             )
             row["speedup_taichi"] = row["median_ms"] / total["median_ms"]
         except Exception as exc:  # pragma: no cover
             print(f"sklearn peer skipped: {exc}", file=sys.stderr)
     sub = queries[:ref_subset]
     ref = reference.radius_knn(pts, sub, k, radius)
-    tref = _time(lambda: reference.radius_knn(pts, sub, k, radius), 1)
+    tref = time_call(lambda: reference.radius_knn(pts, sub, k, radius), 1)
     b.add(
         "radius_knn",
         name,
         f"torch reference ({len(sub)} queries)",
         {**sizes, "n_queries": len(sub)},
         tref,
-        agree=_agree(ours_idx[: len(sub)], ref.idx.numpy()),
+        agree=agree(ours_idx[: len(sub)], ref.idx.numpy()),
     )
 
 
@@ -309,7 +236,7 @@ def memory_bandwidth(b: Bench, op: str) -> tuple[dict[str, float], int, float]:
     src = torch.rand(32 * 2**20)
     dst = torch.empty_like(src)
     copy_bytes = 2 * src.numel() * src.element_size()
-    tcopy = _time(lambda: dst.copy_(src), b.repeats)
+    tcopy = time_call(lambda: dst.copy_(src), b.repeats)
     gbs = copy_bytes / (tcopy["median_ms"] * 1e-3) / 1e9
     b.add(
         op,
@@ -367,17 +294,17 @@ def bench_knn_batched(
 
     out = batched()
     ref = reference.radius_knn_batched(pad_p[:2], pad_q[:2], k, radius, plen[:2], qlen[:2])
-    agree = _agree(out.idx[:2].reshape(-1, k).numpy(), ref.idx.reshape(-1, k).numpy())
+    same = agree(out.idx[:2].reshape(-1, k).numpy(), ref.idx.reshape(-1, k).numpy())
     loop = b.add(
-        "radius_knn", name, f"taichi {n_b} x (build+query)", sizes, _time(per_cloud, b.repeats)
+        "radius_knn", name, f"taichi {n_b} x (build+query)", sizes, time_call(per_cloud, b.repeats)
     )
     row = b.add(
         "radius_knn",
         name,
         "taichi batched build+query (one launch each)",
         sizes,
-        _time(batched, b.repeats),
-        agree=agree,
+        time_call(batched, b.repeats),
+        agree=same,
     )
     loop["speedup_taichi"] = loop["median_ms"] / row["median_ms"]
 
@@ -435,7 +362,7 @@ def bench_composite(b: Bench, n_rays: int, n_samples: int, c: int) -> None:
             workload,
             f"{label} forward",
             sizes,
-            _time(lambda fn=fn: fwd(fn, x), b.repeats),
+            time_call(lambda fn=fn: fwd(fn, x), b.repeats),
             max_abs_diff=err,
         )
         rows[(label, "fb")] = b.add(
@@ -443,7 +370,7 @@ def bench_composite(b: Bench, n_rays: int, n_samples: int, c: int) -> None:
             workload,
             f"{label} forward+backward",
             sizes,
-            _time(lambda fn=fn: fwd_bwd(fn, x), b.repeats),
+            time_call(lambda fn=fn: fwd_bwd(fn, x), b.repeats),
         )
     for key in ("fwd", "fb"):
         rows[("torch reference", key)]["speedup_taichi"] = (
@@ -459,7 +386,7 @@ def bench_composite(b: Bench, n_rays: int, n_samples: int, c: int) -> None:
             "packed 8 (launch overhead)",
             f"taichi {label}",
             tiny_sizes,
-            _time(lambda fn=fn: fn(ht.composite, tiny), max(b.repeats, 25)),
+            time_call(lambda fn=fn: fn(ht.composite, tiny), max(b.repeats, 25)),
         )
     # bytes-moved floor: the bytes forward + backward must move over the bandwidth of a
     # torch copy of a large tensor (bytes read + written), measured in this run
@@ -526,7 +453,7 @@ def bench_sparse(b: Bench, pts: torch.Tensor, mlp_dtype: torch.dtype) -> None:
         "one 7x7 view",
         "sample_rays + radius_knn (sparse)",
         sizes,
-        _time(sparse, b.repeats),
+        time_call(sparse, b.repeats),
         kept_samples=kept,
         kept_fraction=frac,
     )
@@ -535,7 +462,7 @@ def bench_sparse(b: Bench, pts: torch.Tensor, mlp_dtype: torch.dtype) -> None:
         "one 7x7 view",
         "radius_knn on all samples (dense)",
         sizes,
-        _time(dense, b.repeats),
+        time_call(dense, b.repeats),
         kept_samples=dense_q.shape[0],
         kept_fraction=1.0,
     )
@@ -561,7 +488,7 @@ def bench_sparse(b: Bench, pts: torch.Tensor, mlp_dtype: torch.dtype) -> None:
             "one 7x7 view",
             f"paper MLP_feature on {label} samples",
             {**sizes, "mlp_rows": n, "mlp_dtype": str(mlp_dtype)},
-            _time(run, max(2, b.repeats // 2)),
+            time_call(run, max(2, b.repeats // 2)),
         )
         if label == "sparse":
             mlp_sparse = row
@@ -646,24 +573,7 @@ def bench_compile(b: Bench) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args_in = list(sys.argv[1:] if argv is None else argv)
-    if "--model" in args_in:
-        # the HNR renderer's speed per future view: its own options follow --model
-        from hnr_taichi.cli.bench_model import main as model_main
-
-        args_in.remove("--model")
-        return model_main(args_in)
-    if "--decision" in args_in:
-        # seconds per HNR-lookahead decision with its per-stage breakdown
-        from hnr_taichi.cli.bench_decision import main as decision_main
-
-        args_in.remove("--decision")
-        return decision_main(args_in)
-    parser = argparse.ArgumentParser(
-        prog="hnr-bench",
-        description=__doc__.splitlines()[0],
-        epilog="hnr-bench --model [options] benchmarks the HNR renderer (see --model --help); "
-        "hnr-bench --decision [options] one HNR-lookahead decision (see --decision --help).",
-    )
+    parser = argparse.ArgumentParser(prog="hnr-bench kernels", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--quick", action="store_true", help="small sizes, few repeats (about a minute)"
     )
@@ -760,16 +670,11 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out, b.rows, indent=1)
     print(f"wrote {len(b.rows)} rows to {args.out}")
     if args.markdown is not None:
-        command = "hnr-bench " + " ".join(args_in)
+        command = "hnr-bench kernels " + " ".join(args_in)
         load = f"load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end"
-        atomic_open_text(args.markdown, markdown_report(b.rows, command.strip(), load))
+        write_text(args.markdown, markdown_report(b.rows, command.strip(), load))
         print(f"wrote {args.markdown}")
     return 0
-
-
-def atomic_open_text(path: Path, text: str) -> None:
-    with atomic_open(path, "w") as f:
-        f.write(text)
 
 
 def markdown_report(rows: list[dict], command: str, machine_note: str = "") -> str:

@@ -1,4 +1,4 @@
-"""Model benchmark (``hnr-bench --model``): milliseconds per rendered future view.
+"""Model benchmark (``hnr-bench model``): milliseconds per rendered future view.
 
 One row per (config, precision, sampling variant): the whole region-level render of
 ``n_candidates x 12`` future views in one batch (7 x 7 rays each: sparse sampling, neighbour
@@ -206,7 +206,13 @@ def bench_neighbor_search(
     """
     from hnr_taichi.ops import build_hash_grid, radius_knn
 
-    from .bench import _time, agree_as_sets, ckdtree_query, sklearn_neighbors, sklearn_query
+    from .bench_common import (
+        agree_as_sets,
+        ckdtree_query,
+        sklearn_neighbors,
+        sklearn_query,
+        time_call,
+    )
 
     cfg = model.cfg
     k, radius = cfg.k_neighbors, cfg.knn_radius
@@ -229,8 +235,8 @@ def bench_neighbor_search(
     methods: list[tuple[str, dict, dict, tuple | None]] = [
         (
             "hnr_taichi radius_knn (hash grid)",
-            _time(synced(lambda: build_hash_grid(prepared.positions, cfg.cell_size)), repeats),
-            _time(synced(lambda: radius_knn(prepared.grid, queries, k, radius)), repeats),
+            time_call(synced(lambda: build_hash_grid(prepared.positions, cfg.cell_size)), repeats),
+            time_call(synced(lambda: radius_knn(prepared.grid, queries, k, radius)), repeats),
             None,
         )
     ]
@@ -243,8 +249,8 @@ def bench_neighbor_search(
         methods.append(
             (
                 "scipy cKDTree",
-                _time(lambda: cKDTree(pn), repeats),
-                _time(lambda: ckdtree_query(tree, qn, k, radius, threads), repeats),
+                time_call(lambda: cKDTree(pn), repeats),
+                time_call(lambda: ckdtree_query(tree, qn, k, radius, threads), repeats),
                 ckdtree_query(tree, qn, k, radius, threads),
             )
         )
@@ -255,8 +261,8 @@ def bench_neighbor_search(
         methods.append(
             (
                 "sklearn NearestNeighbors kd_tree",
-                _time(lambda: sklearn_neighbors(pn, k, threads), repeats),
-                _time(lambda: sklearn_query(nn, qn, radius), repeats),
+                time_call(lambda: sklearn_neighbors(pn, k, threads), repeats),
+                time_call(lambda: sklearn_query(nn, qn, radius), repeats),
                 sklearn_query(nn, qn, radius),
             )
         )
@@ -449,7 +455,7 @@ def markdown_report(rows: list[dict[str, Any]], command: str, machine_note: str 
 
 def main(argv: list[str] | None = None) -> int:
     args_in = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="hnr-bench --model", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="hnr-bench model", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_model.json"))
     parser.add_argument(
         "--markdown",
@@ -544,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
         "rays": n_views * 49,
     }
     print(
-        f"hnr-bench --model: {device}, {args.threads} threads, {repeats} repeats, "
+        f"hnr-bench model: {device}, {args.threads} threads, {repeats} repeats, "
         f"{len(cloud)} features, {n_views} views ({args.candidates} candidates x 12), "
         f"bf16 matrix units: {bf16_supported(device)}",
         flush=True,
@@ -687,11 +693,11 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out, rows, indent=1)
     print(f"wrote {len(rows)} rows to {args.out}")
     if args.markdown is not None:
-        from .bench import atomic_open_text
+        from .bench_common import write_text
 
-        command = "hnr-bench --model " + " ".join(args_in)
+        command = "hnr-bench model " + " ".join(args_in)
         load = f"load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end"
-        atomic_open_text(args.markdown, markdown_report(rows, command.strip(), load))
+        write_text(args.markdown, markdown_report(rows, command.strip(), load))
         print(f"wrote {args.markdown}")
     return 0
 

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from hnr_taichi.files import atomic_write_bytes
+from hnr_taichi.geometry import wrap_angle
 from hnr_taichi.world import HouseObject, World, assets_dir, load_house_spec
 from vln_policy.episodes.r2r import ACTIONS, Episode, Goal, GroundTruth
 from vln_policy.episodes.reference import walk_reference
@@ -339,10 +340,6 @@ class GeneratedSplit:
 # --------------------------------------------------------------------------------------------
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def _heading(a: np.ndarray, b: np.ndarray) -> float:
     return math.atan2(float(b[1] - a[1]), float(b[0] - a[0]))
 
@@ -564,7 +561,7 @@ def _make_path(
     if cfg.hidden_targets and stop_in_last_panorama:
         return None  # the stop object would be seen before the last move
     thr = math.radians(cfg.turn_threshold_deg)
-    turn_angles = [_wrap(yaws[k] - yaws[k - 1]) for k in range(1, len(nodes) - 1)]
+    turn_angles = [wrap_angle(yaws[k] - yaws[k - 1]) for k in range(1, len(nodes) - 1)]
     turns = [_direction_word(a, thr, math.pi + 1) for a in turn_angles]
     rooms = [int(r) for r in world.room_at(nodes)]
     # events: the sharpest turns (in path order), else one straight stretch in the middle
@@ -595,7 +592,7 @@ def _make_path(
             entered = index.room_type[rooms[k + 1]]
         events.append((turns[k - 1], lm, entered))
     first_dir = _heading(nodes[0], nodes[1])
-    start_word = _direction_word(_wrap(first_dir - yaw), thr)
+    start_word = _direction_word(wrap_angle(first_dir - yaw), thr)
     if start_word == "straight":
         start_word = "forward"
     start_room = index.room_type.get(rooms[0], "room")
