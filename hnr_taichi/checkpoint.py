@@ -220,7 +220,12 @@ def load_checkpoint(
             f"checkpoint file {str(path)!r} is corrupted: its payload cannot be unpickled "
             f"({type(error).__name__}: {error})"
         ) from error
-    if not isinstance(obj, dict) or "model_name" not in obj or "state" not in obj:
+    if (  # the layout save_checkpoint writes: a str model name, a dict state and config
+        not isinstance(obj, dict)
+        or not isinstance(obj.get("model_name"), str)
+        or not isinstance(obj.get("state"), dict)
+        or not isinstance(obj.get("config", {}), dict)
+    ):
         raise ValueError(f"checkpoint file {str(path)!r} has an unexpected payload layout")
     if obj.get("format_version", 0) > _FORMAT_VERSION:
         raise ValueError(

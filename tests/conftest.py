@@ -51,3 +51,61 @@ def tiny_policy_training() -> dict:
         checkpoint_every=1,
         progress=False,
     )
+
+
+@pytest.fixture(scope="module")
+def vln_cli_files(tmp_path_factory) -> dict:
+    """The files of the vln-navigate / vln-eval tests (see `helpers.vln_cli_argv`): two tiny
+    episodes and one whose start lies outside the house ("broken"), the shipped 3-room house,
+    a random tiny CLIP, a tiny single-view policy and a random waypoint predictor."""
+    import dataclasses
+
+    from helpers import copy_house, tiny_clip_config, tiny_episodes, tiny_policy, tiny_world
+
+    from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
+    from vln_policy.agent import AgentConfig
+    from vln_policy.episodes.r2r import write_episodes
+    from vln_policy.model import save_policy
+    from vln_policy.waypoints import WaypointPredictor, save_waypoint_predictor
+
+    root = tmp_path_factory.mktemp("vln_cli")
+    world = tiny_world()
+    eps = tiny_episodes(world, 2, seed=2)
+    lo, _ = world.mesh.bounds
+    broken = dataclasses.replace(
+        eps[0], episode_id="broken", start_position=(float(lo[0]), float(lo[1]), 0.0)
+    )
+    write_episodes(root / "eps.json.gz", [*eps, broken])
+    houses = copy_house(root / "houses")
+    loaded = random_clip(tiny_clip_config(), seed=0)
+    save_clip(root / "clip.pt", loaded.model, loaded.config)
+    clip = ClipEncoder(loaded)
+    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
+    meta = {"agent": agent, "clip": str(root / "clip.pt"), "iteration": 0}
+    save_policy(root / "policy.pt", tiny_policy(clip), meta)
+    save_waypoint_predictor(root / "waypoints.pt", WaypointPredictor())
+    return {"root": root, "houses": houses, "ids": [e.episode_id for e in eps]}
+
+
+@pytest.fixture(scope="module")
+def policy_train_files(tmp_path_factory, tiny_policy_training) -> dict:
+    """The inputs of the policy-training tests (see `helpers.policy_train_config`): three tiny
+    episodes, the shipped 3-room house, a random tiny CLIP, the `tiny_policy_training` settings."""
+    from helpers import copy_house, tiny_clip_config, tiny_episodes, tiny_world
+
+    from hnr_taichi.clip import random_clip, save_clip
+    from vln_policy.episodes.r2r import write_episodes
+
+    root = tmp_path_factory.mktemp("vln_train")
+    world = tiny_world()
+    eps = tiny_episodes(world, 3, seed=1)
+    write_episodes(root / "train.json.gz", eps)
+    houses = copy_house(root / "houses")
+    clip = random_clip(tiny_clip_config(), seed=0)
+    save_clip(root / "clip.pt", clip.model, clip.config)
+    return {
+        "episodes": str(root / "train.json.gz"),
+        "houses": str(houses),
+        "clip": str(root / "clip.pt"),
+        "tiny": tiny_policy_training,
+    }

@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import ASSETS, HOUSE, tiny_clip_config
 from hypothesis import given
 from hypothesis import strategies as st
-from test_vln_agent import ASSETS, HOUSE, tiny_clip_config
 
 from hnr_taichi import atlas as atlas_mod
 from hnr_taichi import geometry

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import copy
-import time
+import threading
 
 import pytest
 import torch
@@ -419,12 +419,17 @@ def test_synthetic_spec_loads_a_shipped_file(tmp_path, monkeypatch, views):
 
 
 def test_uncached_pretrained_tag_fails_fast_offline(monkeypatch):
+    """Offline, an uncached tag is an error at once: no reachability probe, no download."""
     monkeypatch.setattr(weights_mod, "_cached_pretrained_file", lambda cfg: (None, ["cache"]))
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    start = time.monotonic()
+    network = []
+    monkeypatch.setattr(weights_mod, "_reachable", lambda host, *a, **k: network.append(host))
+    monkeypatch.setattr(
+        weights_mod.open_clip, "create_model", lambda *a, **k: network.append("download")
+    )
     with pytest.raises(ClipWeightsUnavailableError, match="offline") as info:
         load_clip("ViT-B-32:openai")
-    assert time.monotonic() - start < 5
+    assert network == []
     assert "ViT-B-32:openai" in str(info.value)
 
 
@@ -441,7 +446,21 @@ def test_uncached_pretrained_tag_fails_fast_without_network(monkeypatch):
     assert probed == ["huggingface.co"]
 
 
-def test_reachable_probe_is_bounded_in_time():
-    start = time.monotonic()
-    assert weights_mod._reachable("nonexistent.invalid", timeout=1.0) is False
-    assert time.monotonic() - start < 3
+def test_reachable_probe_is_bounded_in_time(monkeypatch):
+    """A connection that never answers: the probe passes its timeout to the connection, gives
+    up waiting for it and says unreachable while the attempt is still pending."""
+    release, attempts, finished = threading.Event(), [], []
+
+    def hanging(address, timeout=None):
+        attempts.append((address, timeout))
+        release.wait(60)
+        finished.append(address)
+        raise OSError("no answer")
+
+    monkeypatch.setattr(weights_mod.socket, "create_connection", hanging)
+    try:
+        assert weights_mod._reachable("example.org", timeout=0.05) is False
+        assert attempts == [(("example.org", 443), 0.05)]
+        assert finished == []  # it did not wait for the connection attempt to end
+    finally:
+        release.set()

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_clip_data
 
 from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.clip import load_clip
@@ -190,27 +191,12 @@ def test_config_errors_name_the_argument():
         EvalConfig(prompt="a photo")
 
 
-def _tiny_data(cache_dir) -> DataConfig:
-    return DataConfig(
-        cache_dir=str(cache_dir),
-        n_train_houses=1,
-        n_heldout_houses=1,
-        min_rooms=2,
-        max_rooms=2,
-        views_per_house=4,
-        resolution=56,
-        min_object_pixels=20,
-        store_size=32,
-        houses_per_shard=1,
-    )
-
-
 class _Interrupt(Exception):
     pass
 
 
 def test_train_resume_is_exact(tmp_path):
-    data = _tiny_data(tmp_path / "cache")
+    data = tiny_clip_data(tmp_path / "cache")
     base = TrainConfig(
         data=data,
         model="tiny",

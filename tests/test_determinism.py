@@ -60,7 +60,7 @@ with torch.no_grad():
     rendered = model.render(cloud, poses)
 out["hnr_features"] = digest(rendered.regions.numpy(), rendered.views.numpy())
 
-from test_vln_agent import ENV, tiny_clip, tiny_episodes, tiny_policy, tiny_world
+from helpers import ENV, tiny_clip, tiny_episodes, tiny_policy, tiny_world
 from vln_policy.agent import AgentConfig, LookaheadAgent, NavigationModels
 from vln_policy.env import VLNEnv
 clip = tiny_clip()

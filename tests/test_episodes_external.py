@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from test_vln_agent import tiny_clip_config, tiny_policy
+from helpers import tiny_clip_config, tiny_policy
 
 from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
 from hnr_taichi.world import Action, assets_dir

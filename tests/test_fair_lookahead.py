@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import DEG, FakeRenderer, candidate_query, tiny_clip, tiny_policy
 from hypothesis import given
 from hypothesis import strategies as st
-from test_representations import DEG, FakeRenderer, _query
 
 from vln_policy.agent import AgentConfig
 from vln_policy.graph import NodeKind
@@ -47,7 +47,7 @@ def test_lookahead_nodes_look_forward_and_beyond_their_candidate():
     # relative to the candidate's travel direction: back (180), ahead, right-back (120),
     # left (80) at 1 m, ahead-left (30)
     wp = _waypoints([180.0, 0.0, 120.0, 80.0, 30.0], [2.0, 1.5, 2.0, 1.0, 2.0])
-    q = _query(angles_deg=(0.0,), dists=(2.0,))
+    q = candidate_query(angles_deg=(0.0,), dists=(2.0,))
     fair = GroundTruthLookaheadRepresentation(
         FakeRenderer(), wp, max_lookahead=2, max_turn=math.pi / 2, beyond_candidate=True
     )(q)
@@ -75,7 +75,7 @@ def test_lookahead_nodes_look_forward_and_beyond_their_candidate():
 def test_nodes_nearer_the_agent_than_their_candidate_are_dropped():
     # 170 deg turn allowed, but the waypoint 1.9 m back toward the agent is nearer than 2 m
     wp = _waypoints([175.0, 0.0], [1.0, 1.0])
-    q = _query(angles_deg=(0.0,), dists=(2.0,))
+    q = candidate_query(angles_deg=(0.0,), dists=(2.0,))
     kw = {"max_lookahead": 2, "max_turn": math.radians(179), "exclude_radius": 0.5}
     on = GroundTruthLookaheadRepresentation(FakeRenderer(), wp, beyond_candidate=True, **kw)(q)
     off = GroundTruthLookaheadRepresentation(FakeRenderer(), wp, beyond_candidate=False, **kw)(q)
@@ -84,7 +84,7 @@ def test_nodes_nearer_the_agent_than_their_candidate_are_dropped():
 
 def test_legacy_lookahead_is_the_top_k_then_the_distance_filters():
     wp = _waypoints([180.0, 0.0, 120.0], [2.0, 1.5, 2.0])
-    q = _query(angles_deg=(0.0,), dists=(2.0,))
+    q = candidate_query(angles_deg=(0.0,), dists=(2.0,))
     legacy = GroundTruthLookaheadRepresentation(FakeRenderer(), wp, max_lookahead=2)(q)
     # best two are 180 (lands on the agent: dropped by exclude_radius) and 0
     assert legacy.lookahead_positions.shape == (1, 3)
@@ -199,8 +199,6 @@ def test_checkpoints_before_the_fairness_settings_keep_their_behaviour(tmp_path)
     """A policy whose recorded agent settings predate the new fields runs as it was trained."""
     import dataclasses
 
-    from test_vln_agent import tiny_clip, tiny_policy
-
     from vln_policy.cli.common import LEGACY_AGENT_SETTINGS, load_setup
     from vln_policy.model import save_policy
 
@@ -228,7 +226,7 @@ def test_candidate_keeps_the_current_view_facing_it():
         seen.setdefault("calls", []).append((views.clone(), mask.clone(), angles.clone()))
         return views.mean(dim=1)
 
-    q = _query(angles_deg=(0.0, 95.0), dists=(2.0, 2.0))
+    q = candidate_query(angles_deg=(0.0, 95.0), dists=(2.0, 2.0))
     wp = _waypoints([0.0], [1.5])
     GroundTruthLookaheadRepresentation(FakeRenderer(), wp, keep_current_view=True)(q, encoder)
     views, mask, angles = seen["calls"][0]  # the candidates' panoramas

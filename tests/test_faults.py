@@ -26,9 +26,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_clip_train import _tiny_data
-from test_vln_cli import _common, setup  # noqa: F401 - setup is a fixture
-from test_vln_train import _cfg, data  # noqa: F401 - data is a fixture
+from helpers import (
+    TINY_PRETRAIN,
+    policy_train_config,
+    tiny_clip_config,
+    tiny_clip_data,
+    vln_cli_argv,
+)
 
 from hnr_taichi import files
 from hnr_taichi.checkpoint import load_checkpoint, save_checkpoint
@@ -157,9 +161,12 @@ POLICY_ITERATIONS = 12
         pytest.param("SIGINT", marks=pytest.mark.slow),
     ],
 )
-def test_killed_policy_training_resumes_to_the_same_parameters(data, tmp_path, one_thread, sig):  # noqa: F811
+def test_killed_policy_training_resumes_to_the_same_parameters(
+    policy_train_files, tmp_path, one_thread, sig
+):
     n, k = POLICY_ITERATIONS, 4
-    cfg = dataclasses.replace(_cfg(data, tmp_path / "killed", n), checkpoint_every=4)
+    cfg = policy_train_config(policy_train_files, tmp_path / "killed", n)
+    cfg = dataclasses.replace(cfg, checkpoint_every=4)
     ckpt, run_log = tmp_path / "killed" / "checkpoint.pt", tmp_path / "killed" / "log.jsonl"
     at, status = _kill_at_checkpoint(
         _policy_argv(cfg), ckpt, "iteration", k, SIGNALS[sig], tmp_path / "train.log", run_log
@@ -219,14 +226,12 @@ def _pretrain_argv(cfg) -> list[str]:
     ],
 )
 def test_killed_pretraining_resumes_to_the_same_parameters(tmp_path, encoder, one_thread, sig):
-    from test_pretrain import TINY
-
     from hnr_taichi.pretrain import CHECKPOINT_NAME, PretrainConfig, pretrain
 
     n, k = 12, 4
     cfg = PretrainConfig(
         run_dir=str(tmp_path / "killed"),
-        **{**TINY, "steps": n, "checkpoint_every": 4, "progress": False},
+        **{**TINY_PRETRAIN, "steps": n, "checkpoint_every": 4, "progress": False},
     )
     ckpt, run_log = tmp_path / "killed" / CHECKPOINT_NAME, tmp_path / "killed" / "log.jsonl"
     at, status = _kill_at_checkpoint(
@@ -421,8 +426,6 @@ def test_trim_jsonl_drops_rows_past_the_checkpoint_and_a_cut_last_line(tmp_path)
 
 def _loaders(tmp_path: Path):
     """name -> (path of a freshly written file, loader)."""
-    from test_vln_agent import tiny_clip_config
-
     from hnr_taichi.clip import load_clip, random_clip, save_clip
     from vln_policy.model import PolicyConfig, PolicyModel, save_policy
     from vln_policy.waypoints import (
@@ -559,7 +562,7 @@ def test_corrupted_house_cache_is_detected_and_rebuilt(tmp_path, caplog, which, 
 def test_corrupted_clip_data_shard_is_rendered_again(tmp_path, caplog, how):
     from hnr_taichi.clip.train import build_dataset, read_shard
 
-    cfg = _tiny_data(tmp_path / "cache")
+    cfg = tiny_clip_data(tmp_path / "cache")
     (shard,) = build_dataset(cfg)
     good = read_shard(shard)
     _damage(shard, how)
@@ -614,19 +617,17 @@ def test_nan_and_inf_depth_count_as_no_return():
 
 
 def test_evaluation_with_failing_episodes_finishes_and_excludes_them(
-    setup,  # noqa: F811
-    tmp_path,
-    monkeypatch,
-    capsys,
+    vln_cli_files, tmp_path, monkeypatch, capsys
 ):
     from hnr_taichi.world import World, load_house_spec
     from vln_policy.cli import evaluate
     from vln_policy.env import VLNEnv
     from vln_policy.episodes import read_episodes, write_episodes
 
-    good = [e for e in read_episodes(setup["root"] / "eps.json.gz") if e.episode_id != "broken"]
-    broken = read_episodes(setup["root"] / "eps.json.gz").get("broken")
-    spec = load_house_spec(Path(setup["houses"]) / f"{good[0].scene_id}.json")
+    root = vln_cli_files["root"]
+    good = [e for e in read_episodes(root / "eps.json.gz") if e.episode_id != "broken"]
+    broken = read_episodes(root / "eps.json.gz").get("broken")
+    spec = load_house_spec(Path(vln_cli_files["houses"]) / f"{good[0].scene_id}.json")
     _, hi = World.from_spec(spec).mesh.bounds
     far = (float(hi[0]) + 20.0, float(hi[1]) + 20.0, 0.0)
     unreachable = dataclasses.replace(
@@ -661,9 +662,9 @@ def test_evaluation_with_failing_episodes_finishes_and_excludes_them(
         return obs
 
     monkeypatch.setattr(VLNEnv, "observe", observe)
-    common = _common(setup)
+    common = vln_cli_argv(vln_cli_files)
     common[common.index("--episodes") + 1] = str(eps)
-    common[common.index("--waypoints") + 1] = str(setup["root"] / "waypoints.pt")  # uses depth
+    common[common.index("--waypoints") + 1] = str(root / "waypoints.pt")  # uses depth
     out = tmp_path / "eval"
     argv = [
         *common,

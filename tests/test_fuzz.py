@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import tiny_episodes, tiny_world
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -420,8 +421,6 @@ def test_fuzz_feature_cloud(n, d, data):
 
 
 def _valid_episode_files() -> tuple[dict, dict]:
-    from test_vln_agent import tiny_episodes, tiny_world
-
     from vln_policy.episodes import GroundTruth, write_episodes, write_ground_truth
 
     world = tiny_world()
@@ -559,6 +558,7 @@ def _checkpoint_bytes() -> bytes:
 
 
 VALID_CKPT = _checkpoint_bytes()
+VALID_EXPECTED = ("hnr", {"a": 1}, None)  # state: checked field by field
 HEADER = 8 + 32
 
 
@@ -566,41 +566,65 @@ def _with_digest(payload: bytes) -> bytes:
     return b"HNRCKPT1" + hashlib.sha256(payload).digest() + payload
 
 
+def _same_json(a, b) -> bool:
+    """Equality of JSON-like values, NaN equal to NaN and bools apart from ints."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
 @st.composite
 def checkpoint_files(draw):
+    """``(file bytes, expected)``: ``expected`` is the ``(model_name, config, state)`` that a
+    load must return, or None where the load must fail with a ValueError naming the file."""
     kind = draw(st.sampled_from(["flip", "truncate", "random_payload", "object_payload", "bytes"]))
-    if kind == "bytes":
-        return draw(st.binary(max_size=200))
+    if kind == "bytes":  # no magic bytes and digest: never a checkpoint
+        return draw(st.binary(max_size=200)), None
     if kind == "random_payload":  # a correct digest of garbage: the unpickler must refuse it
-        return _with_digest(draw(st.binary(max_size=200)))
+        return _with_digest(draw(st.binary(max_size=200))), None
     if kind == "object_payload":  # a well-formed torch file of any structure
         obj = draw(json_values)
+        expected = None  # a bare JSON value: keys of at most 6 characters, no "model_name"
         if draw(st.booleans()):
             obj = {
                 "model_name": draw(st.sampled_from(["hnr", "vln_policy", "x"])),
                 "state": obj,
                 "config": draw(json_values),
             }
+            # save_checkpoint writes a str model name, a dict state and a dict config: a
+            # payload with another state or config must be refused
+            if isinstance(obj["state"], dict) and isinstance(obj["config"], dict):
+                expected = (obj["model_name"], obj["config"], obj["state"])
         buffer = io.BytesIO()
         torch.save(obj, buffer)
-        return _with_digest(buffer.getvalue())
+        return _with_digest(buffer.getvalue()), expected
     raw = bytearray(VALID_CKPT)
     if kind == "truncate":
-        return bytes(raw[: draw(st.integers(0, len(raw) - 1))])
+        return bytes(raw[: draw(st.integers(0, len(raw) - 1))]), None
     for _ in range(draw(st.integers(1, 3))):
         raw[draw(st.integers(0, len(raw) - 1))] ^= draw(st.integers(1, 255))
-    return bytes(raw)
+    # flips of one byte can cancel out: the file is the valid one again
+    return bytes(raw), (VALID_EXPECTED if bytes(raw) == VALID_CKPT else None)
 
 
 @FUZZ
-@given(content=checkpoint_files())
-def test_fuzz_load_checkpoint(content):
+@given(file=checkpoint_files())
+def test_fuzz_load_checkpoint(file):
+    content, expected = file
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "c.pt"
         path.write_bytes(content)
         ckpt = _check_loader(load_checkpoint, path)
-    if ckpt is not None:
-        assert isinstance(ckpt.state, object) and isinstance(ckpt.model_name, object)
+    if expected is None:
+        assert ckpt is None, "a damaged or foreign file loaded"
+        return
+    assert ckpt is not None and ckpt.path == path
+    assert isinstance(ckpt.model_name, str) and ckpt.model_name == expected[0]
+    assert isinstance(ckpt.config, dict) and _same_json(ckpt.config, expected[1])
+    assert isinstance(ckpt.state, dict)
+    if expected is VALID_EXPECTED:
+        assert ckpt.state.keys() == {"model", "step"} and ckpt.state["step"] == 3
+        assert torch.equal(ckpt.state["model"]["w"], torch.arange(40.0))
+    else:
+        assert _same_json(ckpt.state, expected[2])
 
 
 @st.composite

@@ -67,7 +67,19 @@ def test_gradcheck_float64():
         return tuple(ht.composite(s, v, delta, ri, n_rays, t=t))
 
     assert torch.autograd.gradcheck(f, (sig, val), eps=1e-6, atol=1e-8)
-    assert torch.autograd.gradgradcheck is not None  # first-order op; second order not claimed
+    # a first-order op: with create_graph=True the gradients are still right, but
+    # differentiating them again is an error (they carry no graph)
+    out = ht.composite(sig, val, delta, ri, n_rays, t=t)
+    grads = torch.autograd.grad(
+        out.values.pow(2).sum() + out.depth.sum(), (sig, val), create_graph=True
+    )
+    ref = reference.composite(sig, val, delta, ri, n_rays, t=t)
+    expected = torch.autograd.grad(ref.values.pow(2).sum() + ref.depth.sum(), (sig, val))
+    for a, b in zip(grads, expected, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+    for g in grads:
+        with pytest.raises(RuntimeError, match="does not require grad|differentiate twice"):
+            torch.autograd.grad(g.sum(), (sig, val))
 
 
 @pytest.mark.gradcheck

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import TINY_PRETRAIN
 
 from hnr_taichi import load_checkpoint
 from hnr_taichi.model import HNR
@@ -20,24 +21,6 @@ from hnr_taichi.pretrain import (
     pretrain,
 )
 
-TINY = dict(
-    clip="random",
-    n_houses=1,
-    n_rooms=2,
-    nodes_per_house=10,
-    n_candidates=2,
-    n_regions=2,
-    render_resolution=56,
-    rgbd_resolution=8,
-    rgb_stride=4,
-    n_samples=24,
-    steps=3,
-    log_every=1,
-    checkpoint_every=100,
-    threads=1,
-    lr=1e-3,
-)
-
 
 @pytest.fixture(scope="module")
 def encoder():
@@ -45,7 +28,7 @@ def encoder():
 
 
 def _cfg(tmp_path: Path, name: str, **kw) -> PretrainConfig:
-    return PretrainConfig(run_dir=str(tmp_path / name), **{**TINY, **kw})
+    return PretrainConfig(run_dir=str(tmp_path / name), **{**TINY_PRETRAIN, **kw})
 
 
 def _params(model: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -205,7 +188,7 @@ def test_console_entry_point_exits_0_and_prints_one_summary_line(tmp_path, capsy
     from hnr_taichi.cli.pretrain import main
 
     argv = ["--run-dir", str(tmp_path / "cli")]
-    for key, value in {**TINY, "steps": 1}.items():
+    for key, value in {**TINY_PRETRAIN, "steps": 1}.items():
         argv += [f"--{key.replace('_', '-')}", str(value)]
     assert main(argv) == 0
     out = capsys.readouterr()

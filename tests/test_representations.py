@@ -6,11 +6,12 @@ import math
 
 import pytest
 import torch
+from helpers import DEG, FakeRenderer, candidate_query
+from helpers import FAKE_DIM as D
 
 from vln_policy.model import PolicyConfig, PolicyModel
 from vln_policy.representations import (
     CandidateNodes,
-    CandidateQuery,
     CandidateRepresentation,
     GroundTruthLookaheadRepresentation,
     HNRLookaheadRepresentation,
@@ -30,36 +31,6 @@ def _one_thread():
     torch.set_num_threads(before)
 
 
-D = 6
-DEG = math.pi / 180
-
-
-def _query(angles_deg=(0.0, 95.0, 350.0), dists=(2.0, 1.0, 3.0)) -> CandidateQuery:
-    views = torch.arange(12.0)[:, None] * 10 + torch.arange(float(D))[None]  # view k: 10k + j
-    return CandidateQuery(
-        agent_position=torch.tensor([1.0, 2.0, 0.5]),
-        agent_heading=90 * DEG,
-        view_features=views,
-        candidate_angles=torch.tensor(angles_deg) * DEG,
-        candidate_distances=torch.tensor(dists),
-    )
-
-
-class FakeRenderer:
-    """View k of the panorama at pose i has feature 100 i + k; depth is constant."""
-
-    def __init__(self) -> None:
-        self.calls: list[tuple[torch.Tensor, torch.Tensor]] = []
-
-    def __call__(self, positions: torch.Tensor, headings: torch.Tensor) -> RenderedPanoramas:
-        self.calls.append((positions.clone(), headings.clone()))
-        n = positions.shape[0]
-        feats = (100 * torch.arange(n)[:, None] + torch.arange(12)[None]).float()
-        return RenderedPanoramas(
-            feats[:, :, None].expand(n, 12, D).clone(), torch.full((n, 12, 16, 16), 2.0)
-        )
-
-
 def fake_waypoints(depth: torch.Tensor) -> WaypointCandidates:
     """Per panorama: straight ahead at 1.5 m, 180 deg back at 2.0 m, left (93 deg) at 0.25 m."""
     n = depth.shape[0]
@@ -75,7 +46,7 @@ def fake_waypoints(depth: torch.Tensor) -> WaypointCandidates:
 
 
 def test_candidate_positions_convention():
-    pos, head = candidate_positions(_query())
+    pos, head = candidate_positions(candidate_query())
     # heading 90 deg (+y); angle 0 -> straight along +y; 95 deg -> nearly -x
     torch.testing.assert_close(pos[0], torch.tensor([1.0, 4.0, 0.5]), atol=1e-6, rtol=0)
     expected = torch.tensor([1 + math.cos(185 * DEG), 2 + math.sin(185 * DEG), 0.5])
@@ -90,7 +61,7 @@ def test_single_view_uses_the_view_facing_each_candidate():
         seen["views"], seen["angles"], seen["mask"] = views, angles, mask
         return views.mean(dim=1)
 
-    out = SingleViewRepresentation()(_query(), encoder)
+    out = SingleViewRepresentation()(candidate_query(), encoder)
     assert isinstance(out, CandidateNodes)
     assert seen["views"].shape == (3, 1, D) and seen["mask"].all()
     # 0 deg -> view 0, 95 deg -> view 3 (90 deg), 350 deg -> view 0 (wraps from 12)
@@ -105,7 +76,7 @@ def test_single_view_uses_the_view_facing_each_candidate():
 def test_lookahead_nodes_from_rendered_depth(cls):
     renderer = FakeRenderer()
     rep = cls(renderer, fake_waypoints, exclude_radius=0.5)
-    q = _query(angles_deg=(0.0, 90.0), dists=(2.0, 2.0))
+    q = candidate_query(angles_deg=(0.0, 90.0), dists=(2.0, 2.0))
     out = rep(q)
     # the renderer got the candidate poses, heading = direction of travel
     ((pos, head),) = renderer.calls
@@ -158,7 +129,7 @@ def test_all_variants_share_one_signature_and_output_layout():
         ),
         GroundTruthLookaheadRepresentation(FakeRenderer(), wp, threshold=0.0, exclude_radius=0.0),
     ]
-    q = _query()
+    q = candidate_query()
     outs = [rep(q, model.encode_views) for rep in reps]
     assert len({rep.name for rep in reps}) == 3
     for rep, out in zip(reps, outs, strict=True):
@@ -181,14 +152,15 @@ def test_all_variants_share_one_signature_and_output_layout():
 def test_no_candidates_and_validation():
     renderer = FakeRenderer()
     rep = HNRLookaheadRepresentation(renderer, fake_waypoints)
-    out = rep(_query(angles_deg=(), dists=()))
+    empty = candidate_query(angles_deg=(), dists=())
+    out = rep(empty)
     assert out.positions.shape == (0, 3) and out.features.shape == (0, D) and not renderer.calls
-    assert SingleViewRepresentation()(_query(angles_deg=(), dists=())).features.shape == (0, D)
-    bad = _query()._replace(view_features=torch.zeros(6, D))
+    assert SingleViewRepresentation()(empty).features.shape == (0, D)
+    bad = candidate_query()._replace(view_features=torch.zeros(6, D))
     with pytest.raises(ValueError, match="view_features"):
         SingleViewRepresentation()(bad)
     with pytest.raises(ValueError, match="candidate_distances"):
-        SingleViewRepresentation()(_query()._replace(candidate_distances=torch.ones(2)))
+        SingleViewRepresentation()(candidate_query()._replace(candidate_distances=torch.ones(2)))
     with pytest.raises(TypeError, match="renderer"):
         HNRLookaheadRepresentation("not callable", fake_waypoints)  # type: ignore[arg-type]
 
@@ -196,4 +168,4 @@ def test_no_candidates_and_validation():
         return RenderedPanoramas(torch.zeros(positions.shape[0], 12, D + 1), torch.zeros(1))
 
     with pytest.raises(ValueError, match="renderer: expected view_features"):
-        HNRLookaheadRepresentation(wrong, fake_waypoints)(_query())
+        HNRLookaheadRepresentation(wrong, fake_waypoints)(candidate_query())

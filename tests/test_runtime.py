@@ -3,7 +3,7 @@
 import os
 import subprocess
 import sys
-import time
+from pathlib import Path
 
 import pytest
 
@@ -37,8 +37,7 @@ def test_reinit_with_other_arch_is_refused():
 
 
 _SCRIPT = """
-import time, torch
-t0 = time.perf_counter()
+import torch
 import hnr_taichi as ht
 ht.init('cpu')
 g = ht.build_hash_grid(torch.rand(100, 3), 0.3)
@@ -47,20 +46,31 @@ ht.sample_rays(g, torch.rand(2, 3), torch.rand(2, 3) + 0.1, 0.0, 1.0, 8, 0.3)
 s = torch.rand(6, requires_grad=True)
 out = ht.composite(s, torch.rand(6, 2), torch.full((6,), 0.1), torch.tensor([0, 0, 1, 1, 1, 2]), 3)
 out.values.sum().backward()
-print(time.perf_counter() - t0)
 """
 
 
+def _kernel_files(cache: Path) -> dict[str, tuple[bytes, int]]:
+    """The compiled kernels in Taichi's offline cache (``*.tic``): name -> (bytes, mtime); a
+    kernel compiled again is written again (a new mtime) even when its bytes are the same."""
+    return {
+        str(p.relative_to(cache)): (p.read_bytes(), p.stat().st_mtime_ns)
+        for p in sorted(cache.rglob("*.tic"))
+    }
+
+
 def test_second_process_uses_offline_cache(tmp_path):
-    env = dict(os.environ, HNR_TAICHI_CACHE=str(tmp_path / "cache"), HNR_TAICHI_ARCH="cpu")
+    """The first process compiles its kernels into the cache; the second finds every one of
+    them there: it writes no kernel file and rewrites none."""
+    cache = tmp_path / "cache"
+    env = dict(os.environ, HNR_TAICHI_CACHE=str(cache), HNR_TAICHI_ARCH="cpu")
     first = subprocess.run([sys.executable, "-c", _SCRIPT], env=env, capture_output=True, text=True)
     assert first.returncode == 0, first.stderr
-    t0 = time.perf_counter()
+    compiled = _kernel_files(cache)
+    assert compiled, f"the offline cache holds no compiled kernel: {list(cache.rglob('*'))}"
+    files_before = sorted(p.relative_to(cache) for p in cache.rglob("*"))
     second = subprocess.run(
         [sys.executable, "-c", _SCRIPT], env=env, capture_output=True, text=True
     )
     assert second.returncode == 0, second.stderr
-    cold, warm = float(first.stdout.split()[-1]), float(second.stdout.split()[-1])
-    assert any((tmp_path / "cache").rglob("*")), "the offline cache wrote nothing"
-    assert time.perf_counter() - t0 > 0
-    assert warm < cold  # compiled kernels were loaded, not rebuilt
+    assert sorted(p.relative_to(cache) for p in cache.rglob("*")) == files_before
+    assert _kernel_files(cache) == compiled  # loaded, not compiled again

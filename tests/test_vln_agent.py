@@ -1,95 +1,27 @@
 """The navigation loop: an episode end to end, the teacher, lookahead variants, determinism.
 
-Tiny settings: a random tiny CLIP (64 px input, 2 x 2 grid, D = 512), the 3-room shipped
-house, 56 px panoramas, occupancy-grid waypoints, 2-3 decisions.
+Tiny settings (tests/helpers.py): a random tiny CLIP (64 px input, 2 x 2 grid, D = 512), the
+3-room shipped house, 56 px panoramas, occupancy-grid waypoints, 2-3 decisions.
 """
 
 from __future__ import annotations
 
 import math
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import ENV, tiny_clip, tiny_episodes, tiny_policy, tiny_world
 
-from hnr_taichi.clip import ClipEncoder, random_clip, synthetic_clip_config
-from hnr_taichi.world import World, load_house_spec
+from hnr_taichi.clip import ClipEncoder
+from hnr_taichi.world import World
 from vln_policy import metrics as vm
 from vln_policy.agent import AgentConfig, LookaheadAgent, NavigationModels
-from vln_policy.env import EnvConfig, VLNEnv
-from vln_policy.episodes.r2r import Episode, Goal
+from vln_policy.env import VLNEnv
+from vln_policy.episodes.r2r import Episode
 from vln_policy.graph import NodeKind
-from vln_policy.model import PolicyConfig, PolicyModel
 from vln_policy.teacher import teacher_targets
 from vln_policy.waypoints import WaypointPredictor, WaypointPredictorConfig, free_distances
-
-ASSETS = Path(__file__).resolve().parents[1] / "assets"
-HOUSE = "house_s0_r3"
-
-
-def tiny_clip_config() -> dict:
-    cfg = synthetic_clip_config()
-    cfg["vision_cfg"].update(image_size=64, patch_size=32, width=32, layers=1, head_width=16)
-    cfg["text_cfg"].update(width=32, heads=1, layers=1)
-    return cfg
-
-
-def tiny_clip() -> ClipEncoder:
-    return ClipEncoder(random_clip(tiny_clip_config(), seed=0))
-
-
-def tiny_policy(clip: ClipEncoder, seed: int = 0) -> PolicyModel:
-    torch.manual_seed(seed)
-    cfg = PolicyConfig(
-        hidden_size=32,
-        n_layers=1,
-        n_heads=2,
-        ffn_size=32,
-        instruction_layers=1,
-        panorama_layers=1,
-        text_dim=int(clip.text_width),
-        view_dim=int(clip.embed_dim),
-    )
-    return PolicyModel(cfg).eval()
-
-
-def tiny_world() -> World:
-    return World.from_spec(load_house_spec(ASSETS / "houses" / f"{HOUSE}.json"), name=HOUSE)
-
-
-def tiny_episodes(world: World, n: int = 2, seed: int = 0) -> list[Episode]:
-    """Episodes between random navigable points 3-8 m apart (geodesic)."""
-    rng = np.random.default_rng(seed)
-    out: list[Episode] = []
-    while len(out) < n:
-        a, b = world.sample_navigable_point(rng, 2)
-        d = world.geodesic_distance(a, b)
-        if not 3.0 <= d <= 8.0:
-            continue
-        out.append(
-            Episode(
-                episode_id=str(len(out)),
-                trajectory_id=len(out),
-                scene_id=HOUSE,
-                start_position=tuple(a),
-                start_yaw=float(rng.uniform(-math.pi, math.pi)),
-                goals=(Goal(tuple(b), 3.0),),
-                instruction_text="walk past the table and stop next to the red sofa",
-                reference_path=(tuple(a), tuple(b)),
-            )
-        )
-    return out
-
-
-def copy_house(dst: Path) -> Path:
-    dst.mkdir(parents=True, exist_ok=True)
-    shutil.copy(ASSETS / "houses" / f"{HOUSE}.json", dst / f"{HOUSE}.json")
-    return dst
-
-
-ENV = EnvConfig(resolution=56, max_steps=200)
 
 
 @pytest.fixture(scope="module")

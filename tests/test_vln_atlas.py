@@ -1,6 +1,6 @@
 """Policy training's fast path: graph-level moves and observations read from a feature atlas.
 
-Tiny settings as tests/test_vln_agent.py: a random tiny CLIP (64 px input, 2 x 2 grid), the
+Tiny settings from tests/helpers.py: a random tiny CLIP (64 px input, 2 x 2 grid), the
 3-room shipped house, 56 px views, occupancy-grid waypoints; the atlas at 1.0 m spacing.
 """
 
@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_vln_agent import HOUSE, copy_house, tiny_clip_config, tiny_episodes, tiny_policy
+from helpers import HOUSE, copy_house, tiny_clip_config, tiny_episodes, tiny_policy, tiny_world
 
 from hnr_taichi.atlas import AtlasConfig, AtlasHouse, HouseAtlas, build_atlas
 from hnr_taichi.clip import ClipEncoder, load_clip, random_clip, save_clip
@@ -222,8 +222,6 @@ def test_atlas_without_view_depth_refuses_the_predictor(setup, tmp_path):
 
 
 def test_env_refuses_a_non_atlas():
-    from test_vln_agent import tiny_world
-
     world = tiny_world()
     episode = tiny_episodes(world, 1)[0]
     with pytest.raises(TypeError, match="atlas: expected a HouseAtlas"):
@@ -352,12 +350,10 @@ def test_two_process_ddp_training_stays_in_sync(
 
 def test_instruction_matching_loss_trains_the_match_head(setup):
     """Each map with its own instruction against the same map with another path's."""
-    from test_vln_agent import tiny_policy as _tiny
-
     from vln_policy.model import PolicyConfig, PolicyModel
 
     world, atlas, clip = setup
-    base = _tiny(clip)
+    base = tiny_policy(clip)
     policy = PolicyModel(PolicyConfig(**{**base.config.__dict__, "match_head": True})).train()
     models = NavigationModels(clip, policy, None)
     cfg = AgentConfig(variant="single_view", waypoint_source="occupancy", max_decisions=2)

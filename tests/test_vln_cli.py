@@ -9,54 +9,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import tiny_clip_config, tiny_policy, vln_cli_argv
 from PIL import Image
-from test_vln_agent import copy_house, tiny_clip_config, tiny_episodes, tiny_policy, tiny_world
 
-from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
+from hnr_taichi.clip import ClipEncoder, random_clip
 from vln_policy.agent import AgentConfig
 from vln_policy.cli import evaluate, navigate
-from vln_policy.episodes.r2r import Episode, Goal, write_episodes
+from vln_policy.episodes.r2r import Episode, Goal
 from vln_policy.model import save_policy
-from vln_policy.waypoints import WaypointPredictor, save_waypoint_predictor
-
-
-@pytest.fixture(scope="module")
-def setup(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("vln_cli")
-    world = tiny_world()
-    eps = tiny_episodes(world, 2, seed=2)
-    lo, _ = world.mesh.bounds
-    broken = dataclasses.replace(
-        eps[0], episode_id="broken", start_position=(float(lo[0]), float(lo[1]), 0.0)
-    )
-    write_episodes(root / "eps.json.gz", [*eps, broken])
-    houses = copy_house(root / "houses")
-    loaded = random_clip(tiny_clip_config(), seed=0)
-    save_clip(root / "clip.pt", loaded.model, loaded.config)
-    clip = ClipEncoder(loaded)
-    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
-    meta = {"agent": agent, "clip": str(root / "clip.pt"), "iteration": 0}
-    save_policy(root / "policy.pt", tiny_policy(clip), meta)
-    save_waypoint_predictor(root / "waypoints.pt", WaypointPredictor())
-    return {"root": root, "houses": houses, "ids": [e.episode_id for e in eps]}
-
-
-def _common(s: dict) -> list[str]:
-    r = s["root"]
-    return [
-        "--episodes",
-        str(r / "eps.json.gz"),
-        "--houses-dir",
-        str(s["houses"]),
-        "--policy",
-        str(r / "policy.pt"),
-        "--waypoints",
-        str(r / "missing_waypoints.pt"),
-        "--hnr",
-        str(r / "missing_hnr.pt"),
-        "--max-decisions",
-        "2",
-    ]
 
 
 def _not_blank(path: Path) -> bool:
@@ -64,15 +24,15 @@ def _not_blank(path: Path) -> bool:
     return a.std() > 5.0
 
 
-def test_navigate_writes_map_and_cloud(setup, tmp_path, capsys):
+def test_navigate_writes_map_and_cloud(vln_cli_files, tmp_path, capsys):
     out = tmp_path / "nav"
-    argv = [*_common(setup), "--episode-id", setup["ids"][0], "--out", str(out), "--quiet"]
+    eid = vln_cli_files["ids"][0]
+    argv = [*vln_cli_argv(vln_cli_files), "--episode-id", eid, "--out", str(out), "--quiet"]
     argv += ["--panels", str(tmp_path / "panels")]
     assert navigate.main(argv) == 0
     text = capsys.readouterr().out
     assert "MISSING" in text and "vln-train waypoints" in text  # the fallback is named
     assert "SPL" in text and "NDTW" in text
-    eid = setup["ids"][0]
     assert _not_blank(out / f"map_{eid}.png")
     assert _not_blank(out / f"cloud_{eid}.png")
     summary = json.loads((out / f"navigate_{eid}.json").read_text())
@@ -83,24 +43,24 @@ def test_navigate_writes_map_and_cloud(setup, tmp_path, capsys):
     assert _not_blank(panels[0])
 
 
-def test_navigate_missing_episode_id(setup, tmp_path, capsys):
-    argv = [*_common(setup), "--episode-id", "nope", "--out", str(tmp_path), "--quiet"]
+def test_navigate_missing_episode_id(vln_cli_files, tmp_path, capsys):
+    argv = [*vln_cli_argv(vln_cli_files), "--episode-id", "nope", "--out", str(tmp_path), "--quiet"]
     assert navigate.main(argv) == 2
     assert "nope" in capsys.readouterr().err
 
 
-def test_checkpoint_of_another_model_is_a_clear_error(setup, tmp_path, capsys):
-    argv = [*_common(setup), "--policy", str(setup["root"] / "waypoints.pt")]
+def test_checkpoint_of_another_model_is_a_clear_error(vln_cli_files, tmp_path, capsys):
+    argv = [*vln_cli_argv(vln_cli_files), "--policy", str(vln_cli_files["root"] / "waypoints.pt")]
     argv += ["--out", str(tmp_path), "--quiet", "--no-cloud"]
     assert navigate.main(argv) == 2
     err = capsys.readouterr().err
     assert "waypoint_predictor" in err and "vln_policy" in err
 
 
-def test_evaluate_reports_broken_episode_and_finishes_the_rest(setup, tmp_path, capsys):
+def test_evaluate_reports_broken_episode_and_finishes_the_rest(vln_cli_files, tmp_path, capsys):
     out = tmp_path / "eval"
-    argv = [*_common(setup), "--variants", "single_view", "--out", str(out), "--quiet"]
-    argv += ["--n-bootstrap", "50", "--episode-ids", *setup["ids"], "broken", "missing-id"]
+    argv = [*vln_cli_argv(vln_cli_files), "--variants", "single_view", "--out", str(out), "--quiet"]
+    argv += ["--n-bootstrap", "50", "--episode-ids", *vln_cli_files["ids"], "broken", "missing-id"]
     assert evaluate.main(argv) == 0
     text = capsys.readouterr().out
     assert "broken" in text and "missing-id" in text
@@ -119,8 +79,8 @@ def test_evaluate_reports_broken_episode_and_finishes_the_rest(setup, tmp_path, 
     assert _not_blank(out / "results.png")  # SR / SPL / nDTW with their intervals
 
 
-def test_evaluate_rejects_bad_limit(setup, capsys):
-    assert evaluate.main([*_common(setup), "--limit", "0"]) == 2
+def test_evaluate_rejects_bad_limit(vln_cli_files, capsys):
+    assert evaluate.main([*vln_cli_argv(vln_cli_files), "--limit", "0"]) == 2
     assert "--limit" in capsys.readouterr().err
 
 
@@ -151,10 +111,10 @@ def _with_empty_instruction(src: Path, dst: Path) -> None:
     dst.write_bytes(gzip.compress(json.dumps(data).encode()))
 
 
-def test_evaluate_reports_empty_instruction_and_merges_runs(setup, tmp_path, capsys):
+def test_evaluate_reports_empty_instruction_and_merges_runs(vln_cli_files, tmp_path, capsys):
     eps = tmp_path / "eps_empty.json.gz"
-    _with_empty_instruction(setup["root"] / "eps.json.gz", eps)
-    common = _common(setup)
+    _with_empty_instruction(vln_cli_files["root"] / "eps.json.gz", eps)
+    common = vln_cli_argv(vln_cli_files)
     common[common.index("--episodes") + 1] = str(eps)
     outs = []
     for name in ("a", "b"):
@@ -182,9 +142,10 @@ def test_evaluate_reports_empty_instruction_and_merges_runs(setup, tmp_path, cap
     assert "results.json" in capsys.readouterr().err
 
 
-def test_evaluate_shards_merge_into_the_whole_run(setup, tmp_path):
-    common = [*_common(setup), "--variants", "single_view", "--quiet", "--n-bootstrap", "50"]
-    ids = ["--episode-ids", *setup["ids"], "broken"]
+def test_evaluate_shards_merge_into_the_whole_run(vln_cli_files, tmp_path):
+    common = [*vln_cli_argv(vln_cli_files), "--variants", "single_view", "--quiet"]
+    common += ["--n-bootstrap", "50"]
+    ids = ["--episode-ids", *vln_cli_files["ids"], "broken"]
     whole_argv = [*common, *ids, "--label", "whole run", "--out", str(tmp_path / "whole")]
     assert evaluate.main(whole_argv) == 0
     for i in range(2):
@@ -202,12 +163,12 @@ def test_evaluate_shards_merge_into_the_whole_run(setup, tmp_path):
     assert evaluate.main([*common, "--shard", "2/2", "--out", str(tmp_path / "bad")]) == 2
 
 
-def test_policy_with_retired_or_unknown_agent_setting(setup, tmp_path):
+def test_policy_with_retired_or_unknown_agent_setting(vln_cli_files, tmp_path):
     """A retired setting in an older checkpoint is dropped with a note; an unknown one is an
     error naming the file and the setting."""
     from vln_policy.cli.common import load_setup
 
-    r = setup["root"]
+    r = vln_cli_files["root"]
     clip = ClipEncoder(random_clip(tiny_clip_config(), seed=0))
     agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
     old = tmp_path / "old.pt"

@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 import pytest
+from helpers import HOUSE, copy_house, tiny_clip_config, tiny_policy, tiny_world
 from hypothesis import given
 from hypothesis import strategies as st
-from test_vln_agent import HOUSE, copy_house, tiny_clip_config, tiny_policy, tiny_world
 
 from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
 from vln_policy import metrics as vm

@@ -9,8 +9,8 @@ import itertools
 import numpy as np
 import pytest
 import torch
+from helpers import ENV, tiny_clip, tiny_episodes, tiny_policy, tiny_world
 from PIL import Image
-from test_vln_agent import ENV, tiny_clip, tiny_episodes, tiny_policy, tiny_world
 
 from hnr_taichi.plots import save_figure
 from vln_policy.agent import AgentConfig, DecisionTrace, LookaheadAgent, NavigationModels

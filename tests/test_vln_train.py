@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
-from test_vln_agent import HOUSE, copy_house, tiny_clip_config, tiny_episodes, tiny_world
+from helpers import HOUSE, policy_train_config
 
 from hnr_taichi.checkpoint import load_checkpoint
-from hnr_taichi.clip import random_clip, save_clip
 from vln_policy.checkpoints import load_policy_checkpoint
-from vln_policy.episodes.r2r import write_episodes
 from vln_policy.train import (
     PolicyTrainConfig,
     WaypointTrainConfig,
@@ -22,40 +19,11 @@ from vln_policy.train import (
 from vln_policy.waypoints import load_waypoint_predictor
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory, tiny_policy_training) -> dict:
-    root = tmp_path_factory.mktemp("vln_train")
-    world = tiny_world()
-    eps = tiny_episodes(world, 3, seed=1)
-    write_episodes(root / "train.json.gz", eps)
-    houses = copy_house(root / "houses")
-    clip = random_clip(tiny_clip_config(), seed=0)
-    save_clip(root / "clip.pt", clip.model, clip.config)
-    return {
-        "episodes": str(root / "train.json.gz"),
-        "houses": str(houses),
-        "clip": str(root / "clip.pt"),
-        "tiny": tiny_policy_training,
-    }
-
-
-def _cfg(data, out: Path, iterations: int, **kw) -> PolicyTrainConfig:
-    return PolicyTrainConfig(
-        episodes=data["episodes"],
-        houses_dir=data["houses"],
-        out=str(out),
-        clip=data["clip"],
-        iterations=iterations,
-        batch_size=1,
-        **{**data["tiny"], **kw},
-    )
-
-
-def test_resume_gives_identical_parameters(data, tmp_path):
-    straight = train_policy(_cfg(data, tmp_path / "a", 2))
-    first = _cfg(data, tmp_path / "b", 1)
+def test_resume_gives_identical_parameters(policy_train_files, tmp_path):
+    straight = train_policy(policy_train_config(policy_train_files, tmp_path / "a", 2))
+    first = policy_train_config(policy_train_files, tmp_path / "b", 1)
     train_policy(first)
-    resumed = train_policy(_cfg(data, tmp_path / "b", 2))
+    resumed = train_policy(policy_train_config(policy_train_files, tmp_path / "b", 2))
     a, _ = load_policy_checkpoint(straight)
     b, meta = load_policy_checkpoint(resumed)
     assert meta["iteration"] == 2
@@ -83,15 +51,15 @@ def test_resume_gives_identical_parameters(data, tmp_path):
     assert [e.step for e in acc.Scalars("loss/imitation")] == [1, 2]
 
 
-def test_policy_checkpoint_records_the_agent(data, tmp_path):
-    path = train_policy(_cfg(data, tmp_path / "c", 1, target="hard"))
+def test_policy_checkpoint_records_the_agent(policy_train_files, tmp_path):
+    path = train_policy(policy_train_config(policy_train_files, tmp_path / "c", 1, target="hard"))
     _, meta = load_policy_checkpoint(path)
     assert meta["agent"]["variant"] == "single_view"
     assert meta["agent"]["target"] == "hard"
-    assert meta["clip"] == data["clip"]
+    assert meta["clip"] == policy_train_files["clip"]
 
 
-def test_train_config_errors_name_the_argument(data):
+def test_train_config_errors_name_the_argument(policy_train_files):
     with pytest.raises(ValueError, match="variant"):
         PolicyTrainConfig(variant="nerf")
     with pytest.raises(ValueError, match="hnr"):
@@ -100,13 +68,13 @@ def test_train_config_errors_name_the_argument(data):
         PolicyTrainConfig(teacher_end=1.5)
 
 
-def test_waypoint_training_reports_recall(data, tmp_path):
+def test_waypoint_training_reports_recall(policy_train_files, tmp_path):
     cfg = WaypointTrainConfig(
         out=str(tmp_path / "wp"),
         train_scenes=(HOUSE,),
-        train_houses_dir=data["houses"],
+        train_houses_dir=policy_train_files["houses"],
         val_scenes=(HOUSE,),
-        val_houses_dir=data["houses"],
+        val_houses_dir=policy_train_files["houses"],
         samples_per_house=6,
         val_samples_per_house=3,
         resolution=32,
