@@ -33,6 +33,7 @@ import warnings
 
 import taichi as ti
 import torch
+from torch.autograd.function import once_differentiable
 
 from ._runtime import ensure_init
 
@@ -349,6 +350,7 @@ class _CompositeFunction(torch.autograd.Function):
         return out_values, weights, trans, opacity, depth, ints
 
     @staticmethod
+    @once_differentiable  # first order only: a double backward raises, never returns 0
     def backward(ctx, g_values, g_weights, g_trans, g_opacity, g_depth, _g_ints):
         val, deltas, t, ints, weights, trans = (x.detach() for x in ctx.saved_tensors)
         need_ds, need_dv = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
@@ -445,6 +447,7 @@ class _WeightedSegmentSum(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g):
         w, v, ri = ctx.saved_tensors
         if w.shape[0] == 0:
