@@ -114,13 +114,25 @@ def build_hash_grid(points: torch.Tensor, cell_size: float, layout: str = "auto"
     Example:
         >>> grid = build_hash_grid(torch.rand(1000, 3), cell_size=0.1)
     """
-    from ..kernels.neighbors import build_tables, choose_layout
-
     _checks.tensor("points", points, ndim=2, last=3, shape_doc="[n_points, 3]")
     cell = _checks.positive_float("cell_size", cell_size)
+    return _build(points.detach().contiguous(), cell, layout)
+
+
+def _build(
+    pts: torch.Tensor,
+    cell: float,
+    layout: str,
+    batch: torch.Tensor | None = None,
+    batches: int = 1,
+    lengths: torch.Tensor | None = None,
+) -> HashGrid:
+    """The checks and the build shared by :func:`build_hash_grid` and
+    :func:`build_batched_grid` (``pts`` packed, ``batch`` each point's cloud)."""
+    from ..kernels.neighbors import build_tables, choose_layout
+
     if layout not in LAYOUTS:
         raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
-    pts = points.detach().contiguous()
     n = pts.shape[0]
     if cell >= _max_squarable(pts.dtype):
         raise ValueError(
@@ -139,15 +151,16 @@ def build_hash_grid(points: torch.Tensor, cell_size: float, layout: str = "auto"
     stencil27 = _stencil_cpu(1).to(pts.device)
     if n == 0:  # the tables of one point at the origin, then emptied
         one = torch.zeros((1, 3), dtype=pts.dtype, device=pts.device)
-        return _empty_grid(pts, cell, build_tables(one, cell, CHUNK, stencil27, "dense"))
+        empty = _empty_grid(pts, cell, build_tables(one, cell, CHUNK, stencil27, "dense"))
+        return empty._replace(lengths=lengths)
     if layout == "dense":
-        cells = choose_layout(pts, cell, "dense").table_size
+        cells = choose_layout(pts, cell, "dense", batch, batches).table_size
         if cells > MAX_DENSE_CELLS:
             raise ValueError(
                 f"layout: 'dense' needs {cells} cells for these points at cell_size {cell} "
                 f"(at most {MAX_DENSE_CELLS}); use 'auto' or 'hash'"
             )
-    t = build_tables(pts, cell, CHUNK, stencil27, layout)
+    t = build_tables(pts, cell, CHUNK, stencil27, layout, batch, batches)
     v = t.views()
     return HashGrid(
         points=pts,
@@ -166,6 +179,7 @@ def build_hash_grid(points: torch.Tensor, cell_size: float, layout: str = "auto"
         table_size=t.layout.table_size,
         layout="dense" if t.layout.dense else "hash",
         tables=t,
+        lengths=lengths,
     )
 
 
@@ -362,62 +376,16 @@ def build_batched_grid(
     Example:
         >>> grid = build_batched_grid(torch.rand(4, 500, 3), 0.1, torch.tensor([500, 20, 0, 7]))
     """
-    from ..kernels.neighbors import build_tables, choose_layout
-
     x = _checks.tensor("points", points, ndim=3, last=3, shape_doc="[batch, max_points, 3]")
     cell = _checks.positive_float("cell_size", cell_size)
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
     n_b, n_p = x.shape[0], x.shape[1]
     lens = _check_lengths("lengths", lengths, n_b, n_p, x.device)
     valid = torch.arange(n_p, device=x.device)[None, :] < lens[:, None]
     packed = x.detach()[valid].contiguous()
-    if packed.shape[0] == 0 or n_b == 0:
-        single = build_hash_grid(packed, cell)
-        return single._replace(lengths=lens)
-    if cell >= _max_squarable(packed.dtype):
-        raise ValueError(
-            f"cell_size: expected a value < {_max_squarable(packed.dtype):.3g} for "
-            f"{packed.dtype} points, got {cell!r}"
-        )
-    m = _checks.magnitude("points", packed)
-    limit = max_coordinate(packed.dtype, cell)
-    if m >= limit:
-        raise ValueError(
-            f"points: coordinates up to {m:.3g} are too large for cell_size {cell} and "
-            f"{packed.dtype} (|coordinate| must be < {limit:.3g})"
-        )
     batch = torch.repeat_interleave(
         torch.arange(n_b, dtype=torch.int32, device=x.device), lens
     ).contiguous()
-    if layout == "dense":
-        cells = choose_layout(packed, cell, "dense", batch, n_b).table_size
-        if cells > MAX_DENSE_CELLS:
-            raise ValueError(
-                f"layout: 'dense' needs {cells} cells for these clouds at cell_size {cell} "
-                f"(at most {MAX_DENSE_CELLS}); use 'auto' or 'hash'"
-            )
-    t = build_tables(packed, cell, CHUNK, _stencil_cpu(1).to(x.device), layout, batch, n_b)
-    v = t.views()
-    return HashGrid(
-        points=packed,
-        sorted_points=t.sorted_points,
-        order=v["order"],
-        cell_start=t.cell_start,
-        cell_count=t.cell_count,
-        cell_lo=v["cell_lo"],
-        cell_hi=v["cell_hi"],
-        chunk_first=v["chunk_first"],
-        chunk_offsets=v["chunk_offsets"],
-        chunk_lo=v["chunk_lo"],
-        chunk_hi=v["chunk_hi"],
-        neighbor_mask=v["neighbor_mask"],
-        cell_size=cell,
-        table_size=t.layout.table_size,
-        layout="dense" if t.layout.dense else "hash",
-        tables=t,
-        lengths=lens,
-    )
+    return _build(packed, cell, layout, batch, max(n_b, 1), lens)
 
 
 def _check_lengths(
