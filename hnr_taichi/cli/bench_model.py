@@ -101,12 +101,20 @@ def candidate_poses(walk: torch.Tensor, n_candidates: int, seed: int) -> torch.T
     return _poses(floor, torch.rand(n_candidates, generator=g) * 2 * math.pi)
 
 
-def matmul_roofline(device: torch.device, repeats: int, n: int = 2048) -> dict[str, float]:
-    """GFLOP/s of an ``n^3`` matrix product in fp32 and bf16 (autocast) on ``device``."""
+def matmul_roofline(
+    device: torch.device, repeats: int, n: int = 2048, dtypes: tuple[str, ...] = ("fp32", "bf16")
+) -> dict[str, float]:
+    """GFLOP/s of an ``n^3`` matrix product in each of ``dtypes`` (fp32; bf16 by autocast) on
+    ``device``; NaN for bf16 where the device has no bf16 matrix units (emulated bf16 products
+    take tens of seconds each and say nothing about the rows, which run fp32 there)."""
+    from hnr_taichi.clip import bf16_supported
+
     a = torch.randn(n, n, device=device)
     b = torch.randn(n, n, device=device)
-    out = {}
-    for name in ("fp32", "bf16"):
+    out = {"fp32": float("nan"), "bf16": float("nan")}
+    for name in dtypes:
+        if name == "bf16" and not bf16_supported(device):
+            continue
         ctx = (
             torch.autocast(device.type, dtype=torch.bfloat16)
             if name == "bf16"
@@ -555,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
         f"bf16 matrix units: {bf16_supported(device)}",
         flush=True,
     )
-    roof = matmul_roofline(device, repeats)
+    roof = matmul_roofline(device, repeats, dtypes=tuple(dict.fromkeys(["fp32", *dtypes])))
     rows.append({"op": "matmul_2048", "sizes": {"n": 2048}, "gflops": roof, "versions": versions})
     print(f"roofline 2048^3 matmul: fp32 {roof['fp32']:.0f} GFLOP/s, bf16 {roof['bf16']:.0f}")
     header = (
