@@ -67,8 +67,8 @@ def test_gradcheck_float64():
         return tuple(ht.composite(s, v, delta, ri, n_rays, t=t))
 
     assert torch.autograd.gradcheck(f, (sig, val), eps=1e-6, atol=1e-8)
-    # a first-order op: with create_graph=True the gradients are still right, but
-    # differentiating them again is an error (they carry no graph)
+    # a first-order op (backward once_differentiable): with create_graph=True the gradients
+    # are still right, but differentiating them again raises instead of returning zeros
     out = ht.composite(sig, val, delta, ri, n_rays, t=t)
     grads = torch.autograd.grad(
         out.values.pow(2).sum() + out.depth.sum(), (sig, val), create_graph=True
@@ -78,8 +78,9 @@ def test_gradcheck_float64():
     for a, b in zip(grads, expected, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
     for g in grads:
-        with pytest.raises(RuntimeError, match="does not require grad|differentiate twice"):
-            torch.autograd.grad(g.sum(), (sig, val))
+        assert g.requires_grad  # a graph that ends in the once_differentiable error
+        with pytest.raises(RuntimeError, match="differentiate twice"):
+            g.sum().backward()
 
 
 @pytest.mark.gradcheck
