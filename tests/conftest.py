@@ -60,12 +60,9 @@ def vln_cli_files(tmp_path_factory) -> dict:
     a random tiny CLIP, a tiny single-view policy and a random waypoint predictor."""
     import dataclasses
 
-    from helpers import copy_house, tiny_clip_config, tiny_episodes, tiny_policy, tiny_world
+    from helpers import copy_house, save_tiny_models, tiny_episodes, tiny_world
 
-    from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
-    from vln_policy.agent import AgentConfig
     from vln_policy.episodes.r2r import write_episodes
-    from vln_policy.model import save_policy
     from vln_policy.waypoints import WaypointPredictor, save_waypoint_predictor
 
     root = tmp_path_factory.mktemp("vln_cli")
@@ -77,12 +74,7 @@ def vln_cli_files(tmp_path_factory) -> dict:
     )
     write_episodes(root / "eps.json.gz", [*eps, broken])
     houses = copy_house(root / "houses")
-    loaded = random_clip(tiny_clip_config(), seed=0)
-    save_clip(root / "clip.pt", loaded.model, loaded.config)
-    clip = ClipEncoder(loaded)
-    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
-    meta = {"agent": agent, "clip": str(root / "clip.pt"), "iteration": 0}
-    save_policy(root / "policy.pt", tiny_policy(clip), meta)
+    save_tiny_models(root)
     save_waypoint_predictor(root / "waypoints.pt", WaypointPredictor())
     return {"root": root, "houses": houses, "ids": [e.episode_id for e in eps]}
 

@@ -100,6 +100,22 @@ def tiny_episodes(world: World, n: int = 2, seed: int = 0) -> list[Episode]:
     return out
 
 
+def save_tiny_models(root: Path) -> None:
+    """A tiny random CLIP (``root/clip.pt``) and a single-view policy on it (``root/policy.pt``,
+    occupancy waypoints), as the command-line tests load them."""
+    import dataclasses
+
+    from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
+    from vln_policy.agent import AgentConfig
+    from vln_policy.model import save_policy
+
+    loaded = random_clip(tiny_clip_config(), seed=0)
+    save_clip(root / "clip.pt", loaded.model, loaded.config)
+    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
+    meta = {"agent": agent, "clip": str(root / "clip.pt"), "iteration": 0}
+    save_policy(root / "policy.pt", tiny_policy(ClipEncoder(loaded)), meta)
+
+
 def copy_house(dst: Path) -> Path:
     dst.mkdir(parents=True, exist_ok=True)
     shutil.copy(ASSETS / "houses" / f"{HOUSE}.json", dst / f"{HOUSE}.json")

@@ -11,20 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from helpers import tiny_clip_config, tiny_policy
+from helpers import save_tiny_models
 
-from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
 from hnr_taichi.world import Action, assets_dir
 from hnr_taichi.world.up_axis import up_rotation
 from vln_policy import metrics as vm
-from vln_policy.agent import AgentConfig
 from vln_policy.cli import evaluate
 from vln_policy.cli.scenes import References, SceneWorlds, find_ground_truth
 from vln_policy.env import EnvConfig, VLNEnv
 from vln_policy.episodes import read_episodes, read_ground_truth
 from vln_policy.episodes.generator import scene_mesh_path, world_for_scene
 from vln_policy.episodes.r2r import Episode, Goal, write_episodes
-from vln_policy.model import save_policy
 
 EPISODES = assets_dir() / "episodes" / "val_unseen.json.gz"
 GROUND_TRUTH = assets_dir() / "episodes" / "val_unseen_gt.json.gz"
@@ -124,12 +121,7 @@ def test_scene_meshes_are_found_in_a_folder(tmp_path):
 @pytest.fixture(scope="module")
 def models(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("external")
-    loaded = random_clip(tiny_clip_config(), seed=0)
-    save_clip(root / "clip.pt", loaded.model, loaded.config)
-    clip = ClipEncoder(loaded)
-    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
-    meta = {"agent": agent, "clip": str(root / "clip.pt"), "iteration": 0}
-    save_policy(root / "policy.pt", tiny_policy(clip), meta)
+    save_tiny_models(root)
     return {"root": root}
 
 
