@@ -67,6 +67,63 @@ def test_grid_cells_are_contiguous_and_deterministic(layout):
         assert (p >= grid.chunk_lo[c]).all() and (p <= grid.chunk_hi[c]).all()
 
 
+def _masks_by_definition(grid, pts, cell, batch=None):
+    """Bit s of a slot's neighbour mask: some occupied (cell, batch) c has the slot's cell at
+    c - stencil[s] (the OR over the cells of a slot in the hash layout)."""
+    from hnr_taichi.ops.neighbors import _stencil_cpu
+
+    cells = torch.floor(pts / cell).long()
+    b = torch.zeros(len(pts), dtype=torch.long) if batch is None else batch.long()
+    occupied = torch.unique(torch.cat([cells, b[:, None]], 1), dim=0)
+    stencil = _stencil_cpu(1).long()
+    masks = torch.zeros(grid.table_size + 1, dtype=torch.int64)
+    lay = grid.tables.layout
+    for s in range(27):
+        masks[lay.slots(occupied[:, :3] - stencil[s], occupied[:, 3])] |= 1 << s
+    return masks
+
+
+@pytest.mark.parametrize("layout", ["dense", "hash"])
+@pytest.mark.parametrize(("n", "cell"), [(3000, 0.3), (20000, 1.0)])
+def test_neighbour_masks_match_their_definition(layout, n, cell):
+    pts = workloads.indoor_cloud(n, seed=5)
+    grid = ht.build_hash_grid(pts, cell, layout=layout)
+    got = grid.neighbor_mask.long() & ((1 << 27) - 1)
+    assert torch.equal(got, _masks_by_definition(grid, pts, cell))
+
+
+@pytest.mark.parametrize("layout", ["dense", "hash"])
+def test_batched_neighbour_masks_match_their_definition(layout):
+    clouds = torch.stack([workloads.indoor_cloud(2000, seed=s) for s in range(3)])
+    lengths = torch.tensor([2000, 1500, 0])
+    grid = ht.build_batched_grid(clouds, 0.5, lengths, layout=layout)
+    packed = torch.cat([clouds[i, : lengths[i]] for i in range(3)])
+    batch = torch.repeat_interleave(torch.arange(3), lengths)
+    got = grid.neighbor_mask.long() & ((1 << 27) - 1)
+    assert torch.equal(got, _masks_by_definition(grid, packed, 0.5, batch))
+
+
+@given(
+    n=st.integers(1, 3000),
+    n_slots=st.integers(1, 5000),
+    n_codes=st.sampled_from([1, 3, 512]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_counting_sort_is_a_stable_argsort(n, n_slots, n_codes, seed):
+    from hnr_taichi.kernels.neighbors import sort_keys
+
+    ht.init("cpu")
+    g = torch.Generator().manual_seed(seed)
+    slots = torch.randint(0, n_slots, (n,), generator=g)
+    keys = slots * 512 + torch.randint(0, n_codes, (n,), generator=g)  # many ties
+    order, sorted_keys, count, start = sort_keys(keys, n_slots)
+    expected = torch.argsort(keys, stable=True)
+    assert torch.equal(order.long(), expected) and torch.equal(sorted_keys, keys[expected])
+    per_slot = torch.bincount(slots, minlength=n_slots)
+    assert torch.equal(count.long(), per_slot)
+    assert torch.equal(start.long(), torch.cumsum(per_slot, 0) - per_slot)
+
+
 def test_duplicates_and_points_exactly_at_radius():
     pts = torch.tensor(
         [[0.0, 0, 0], [0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0.0, 0, 0], [2, 0, 0]]

@@ -665,7 +665,7 @@ def _build_kernels(dtype: torch.dtype):
         pbatch: ti.types.ndarray(dtype=ti.i32, ndim=1),
         batched: ti.i32,
         keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
-        order: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        order: ti.types.ndarray(dtype=ti.i32, ndim=1),
         cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
         stencil: ti.types.ndarray(dtype=ti.i32, ndim=2),
         offsets: ti.types.ndarray(dtype=ti.i32, ndim=1),
@@ -697,7 +697,7 @@ def _build_kernels(dtype: torch.dtype):
         n_chunks = offsets[4] - offsets[3] - 1
         inf = ti.cast(ti.math.inf, dt)
         for j in range(n):  # the points in slot order, their original indices and batches
-            i = ti.cast(order[j], ti.i32)
+            i = order[j]
             for a in ti.static(range(3)):
                 sorted_points[j, a] = points[i, a]
             itab[o_ord + j] = i
@@ -706,24 +706,50 @@ def _build_kernels(dtype: torch.dtype):
         # chunk ranges and occupancy masks; "or" is order-independent, so the (rare: once per
         # cell) atomics are deterministic
         for j in range(n):
-            slot = ti.cast(keys[order[j]] >> 9, ti.i32)
+            slot = ti.cast(keys[j] >> 9, ti.i32)
             pos = j - cell_start[slot]
             if pos % chunk_size == 0:
                 itab[o_co + itab[slot] + pos // chunk_size] = j
-            c = _cell_of(sorted_points, j, cell_size)
-            b = _batch_of(pbatch, batched, ti.cast(order[j], ti.i32))
-            first = pos == 0
-            if not first:  # a new (cell, batch) run: colliding ones may interleave in a slot
-                p = _cell_of(sorted_points, j - 1, cell_size)
-                pb = _batch_of(pbatch, batched, ti.cast(order[j - 1], ti.i32))
-                first = p[0] != c[0] or p[1] != c[1] or p[2] != c[2] or pb != b
-            if first:
-                # the cell c - offset sees an occupied neighbour at stencil offset s
-                for s in range(27):
-                    q = _slot(
-                        c[0] - stencil[s, 0], c[1] - stencil[s, 1], c[2] - stencil[s, 2], b, geo
-                    )
-                    ti.atomic_or(itab[o_nm + ti.cast(q, ti.i32)], 1 << s)
+            if dense == 0:
+                c = _cell_of(sorted_points, j, cell_size)
+                b = _batch_of(pbatch, batched, order[j])
+                first = pos == 0
+                if not first:  # a new (cell, batch) run: colliding ones may interleave in a slot
+                    p = _cell_of(sorted_points, j - 1, cell_size)
+                    pb = _batch_of(pbatch, batched, order[j - 1])
+                    first = p[0] != c[0] or p[1] != c[1] or p[2] != c[2] or pb != b
+                if first:
+                    # the cell c - offset sees an occupied neighbour at stencil offset s
+                    for s in range(27):
+                        q = _slot(
+                            c[0] - stencil[s, 0],
+                            c[1] - stencil[s, 1],
+                            c[2] - stencil[s, 2],
+                            b,
+                            geo,
+                        )
+                        ti.atomic_or(itab[o_nm + ti.cast(q, ti.i32)], 1 << s)
+        # dense: the same masks gathered, one thread per slot and no atomics: bit s of a
+        # cell's mask is set when the cell at stencil offset s is occupied (a cell is one slot;
+        # every point's cell lies inside the padded box, so the sentinel's mask stays 0; a real
+        # slot's points end where the next slot's begin, the sentinel is last). A top-level
+        # loop (empty for the hash layout), so that it runs in parallel.
+        box = nx * ny * nz
+        for q in range((n_slots - 1) * ti.cast(dense != 0, ti.i32)):
+            r = ti.cast(q, ti.i64) % box
+            lx = r // (ny * nz)
+            ly = (r // nz) % ny
+            lz = r % nz
+            bits = 0
+            for s in ti.static(range(27)):
+                jx = lx + stencil[s, 0]
+                jy = ly + stencil[s, 1]
+                jz = lz + stencil[s, 2]
+                if jx >= 0 and jx < nx and jy >= 0 and jy < ny and jz >= 0 and jz < nz:
+                    o = ti.cast(ti.cast(q, ti.i64) - r + (jx * ny + jy) * nz + jz, ti.i32)
+                    if cell_start[o + 1] > cell_start[o]:  # occupied: a slot with points
+                        bits |= 1 << s
+            itab[o_nm + q] = bits
         itab[o_co + n_chunks] = n
         # bounding boxes by plain reductions (one thread per chunk, then per slot): no atomics
         for c in range(n_chunks):
@@ -746,6 +772,97 @@ def _build_kernels(dtype: torch.dtype):
                 ftab[o_chi + 3 * s + a] = hi
 
     return _mark_cells, _cell_keys, _tables
+
+
+@functools.cache
+def _sort_kernel():
+    """The build's sort: the points ordered by key (slot * 512 + Morton code), ties by index,
+    i.e. ``torch.argsort(keys, stable=True)``, as two stable counting sorts (by code, then by
+    slot) that move (key, index) pairs, so each pass reads its input in order and only its
+    writes scatter; plus each slot's count and first position. Serial loops: linear in the
+    points and slots, and on 1M points faster than a comparison sort on two threads."""
+    ensure_init()
+
+    @ti.kernel
+    def _counting_sort(
+        keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        code_tab: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cell_count: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cell_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        cursor: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        tmp_keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        tmp_index: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        sorted_keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+        order: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    ):
+        n = keys.shape[0]
+        n_slots = cell_count.shape[0]
+        for c in range(1024):  # code_tab: counts of the 512 codes, then their cursors
+            code_tab[c] = 0
+        for s in range(n_slots):
+            cell_count[s] = 0
+        ti.loop_config(serialize=True)
+        for i in range(n):
+            key = keys[i]
+            code_tab[ti.cast(key & 511, ti.i32)] += 1
+            cell_count[ti.cast(key >> 9, ti.i32)] += 1
+        ti.loop_config(serialize=True)
+        for c in range(512):
+            if c == 0:
+                code_tab[512] = 0
+            else:
+                code_tab[512 + c] = code_tab[511 + c] + code_tab[c - 1]
+        ti.loop_config(serialize=True)
+        for s in range(n_slots):
+            if s == 0:
+                cell_start[0] = 0
+            else:
+                cell_start[s] = cell_start[s - 1] + cell_count[s - 1]
+            cursor[s] = cell_start[s]
+        ti.loop_config(serialize=True)
+        for i in range(n):  # stable by code
+            key = keys[i]
+            c = 512 + ti.cast(key & 511, ti.i32)
+            tmp_keys[code_tab[c]] = key
+            tmp_index[code_tab[c]] = i
+            code_tab[c] += 1
+        ti.loop_config(serialize=True)
+        for j in range(n):  # then stable by slot
+            key = tmp_keys[j]
+            s = ti.cast(key >> 9, ti.i32)
+            sorted_keys[cursor[s]] = key
+            order[cursor[s]] = tmp_index[j]
+            cursor[s] += 1
+
+    return _counting_sort
+
+
+def sort_keys(
+    keys: torch.Tensor, n_slots: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(order, sorted_keys, cell_count, cell_start)`` of cell keys ``[n]`` (int64,
+    ``slot * 512 + code`` with ``slot < n_slots``): ``order`` (int32) equals
+    ``torch.argsort(keys, stable=True)`` and ``sorted_keys = keys[order]``; ``cell_count
+    [n_slots]`` (int32) the points per slot and ``cell_start`` their first position."""
+    dev = keys.device
+    n = keys.shape[0]
+    i32 = {"dtype": torch.int32, "device": dev}
+    order = torch.empty(n, **i32)
+    sorted_keys = torch.empty_like(keys)
+    cell_count = torch.empty(n_slots, **i32)
+    cell_start = torch.empty(n_slots, **i32)
+    _sort_kernel()(
+        keys,
+        torch.empty(1024, **i32),
+        cell_count,
+        cell_start,
+        torch.empty(n_slots, **i32),
+        torch.empty_like(keys),
+        torch.empty(n, **i32),
+        sorted_keys,
+        order,
+    )
+    return order, sorted_keys, cell_count, cell_start
 
 
 def table_size_for(occupied: int) -> int:
@@ -772,8 +889,9 @@ def choose_layout(
     npdt = _NP_DTYPES[points.dtype]
     # cells of the extreme coordinates, with the kernels' arithmetic (floor of the quotient in
     # the points' dtype): floor is monotonic, so these are the extreme cells
-    lo_p = points.amin(0).cpu().numpy().astype(npdt)
-    hi_p = points.amax(0).cpu().numpy().astype(npdt)
+    lo_t, hi_t = torch.aminmax(points, dim=0)  # one pass (amin and amax are two)
+    lo_p = lo_t.cpu().numpy().astype(npdt)
+    hi_p = hi_t.cpu().numpy().astype(npdt)
     c = npdt(cell_size)
     lo = np.floor(lo_p / c).astype(np.int64) - 1
     hi = np.floor(hi_p / c).astype(np.int64) + 1
@@ -860,10 +978,8 @@ def build_tables(
     pb, batched = _batch_arg(batch, dev)
     keys = torch.empty(n, dtype=torch.int64, device=dev)
     keys_k(points, pb, batched, cell_size, *lay.scalars(), keys)
-    order = torch.argsort(keys, stable=True)
     s1 = lay.table_size + 1  # with the sentinel
-    cell_count = torch.bincount(keys >> 9, minlength=s1).to(torch.int32)
-    cell_start = (torch.cumsum(cell_count, 0, dtype=torch.int32) - cell_count).contiguous()
+    order, keys, cell_count, cell_start = sort_keys(keys, s1)
     chunks = (cell_count + chunk_size - 1) // chunk_size
     n_chunks = int(chunks.sum())
     o_co = s1 + 1

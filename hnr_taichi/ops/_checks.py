@@ -41,7 +41,8 @@ def magnitude(name: str, x: torch.Tensor) -> float:
     """Largest absolute value (0 when empty); ValueError on NaN or inf. One pass."""
     if x.numel() == 0:
         return 0.0
-    m = float(x.detach().abs().amax())  # NaN propagates through amax
+    lo, hi = torch.aminmax(x.detach())  # NaN propagates through both; no |x| temporary
+    m = max(-float(lo), float(hi))
     if not math.isfinite(m):
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
     return m
