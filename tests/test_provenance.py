@@ -84,6 +84,6 @@ def test_explicit_policy_resume_without_a_checkpoint_is_an_error(tmp_path, capsy
     with pytest.raises(FileNotFoundError, match="resume") as info:
         train_policy(PolicyTrainConfig(out=str(tmp_path / "run"), resume=True))
     assert str(missing) in str(info.value)
-    assert main(["policy", "--out", str(tmp_path / "run"), "--resume"]) == 2
+    assert main(["policy", "--out", str(tmp_path / "run"), "--resume"]) == 1  # job could not run
     assert str(missing) in capsys.readouterr().err
     assert not (tmp_path / "run").exists()  # refused before anything is written

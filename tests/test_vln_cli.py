@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -45,14 +46,15 @@ def test_navigate_writes_map_and_cloud(vln_cli_files, tmp_path, capsys):
 
 def test_navigate_missing_episode_id(vln_cli_files, tmp_path, capsys):
     argv = [*vln_cli_argv(vln_cli_files), "--episode-id", "nope", "--out", str(tmp_path), "--quiet"]
-    assert navigate.main(argv) == 2
-    assert "nope" in capsys.readouterr().err
+    assert navigate.main(argv) == 1  # an input the job cannot use
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("vln-navigate: error: ") and "nope" in line
 
 
 def test_checkpoint_of_another_model_is_a_clear_error(vln_cli_files, tmp_path, capsys):
     argv = [*vln_cli_argv(vln_cli_files), "--policy", str(vln_cli_files["root"] / "waypoints.pt")]
     argv += ["--out", str(tmp_path), "--quiet", "--no-cloud"]
-    assert navigate.main(argv) == 2
+    assert navigate.main(argv) == 1
     err = capsys.readouterr().err
     assert "waypoint_predictor" in err and "vln_policy" in err
 
@@ -81,14 +83,74 @@ def test_evaluate_reports_broken_episode_and_finishes_the_rest(vln_cli_files, tm
 
 def test_evaluate_rejects_bad_limit(vln_cli_files, capsys):
     assert evaluate.main([*vln_cli_argv(vln_cli_files), "--limit", "0"]) == 2
-    assert "--limit" in capsys.readouterr().err
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == "vln-eval: error: --limit: expected an int >= 1, got 0"
+
+
+@pytest.mark.parametrize(
+    ("module", "flags"),
+    [
+        ("navigate", ["--episode-id", "--variant", "--panels DIR", "--no-cloud", "--up", "-v"]),
+        ("evaluate", ["--variants", "--shard I/N", "--merge DIR", "--instructions", "--label"]),
+        ("lookahead_depth", ["--observed", "--resolutions", "--upsample", "--threads"]),
+    ],
+)
+def test_command_help_lists_the_options(module, flags, capsys):
+    import importlib
+
+    main = importlib.import_module(f"vln_policy.cli.{module}").main
+    assert main(["--help"]) == 0
+    text = capsys.readouterr().out
+    for flag in [*flags, "--episodes", "--hnr", "--waypoints", "--clip", "--out"]:
+        assert flag in text, flag
+
+
+def test_documented_command_lines_parse(tmp_path):
+    """The flags the README's vln-eval / vln-navigate commands use keep their meaning."""
+    from hnr_taichi.cli import parse
+
+    line = "--max-decisions 10 --waypoint-source occupancy --variants hnr_lookahead "
+    line += "--candidate-only --label 'HNR, candidate scores only' --limit 120 --shard 1/2 -v "
+    line += "--episode-ids 3 4 --up 1,0,0,0,0,-1,0,1,0 --scenes-dir meshes/ --quiet"
+    cfg = parse(evaluate.EvalConfig, shlex.split(line), prog="vln-eval")
+    assert (cfg.max_decisions, cfg.waypoint_source, cfg.variants) == (
+        10,
+        "occupancy",
+        ("hnr_lookahead",),
+    )
+    assert (
+        cfg.candidate_only
+        and cfg.verbose
+        and cfg.quiet
+        and cfg.label == "HNR, candidate scores only"
+    )
+    assert (cfg.limit, cfg.shard_index, cfg.episode_ids) == (120, (1, 2), ("3", "4"))
+    assert cfg.scenes_dir == Path("meshes") and cfg.up_axis.tolist()[1] == [0, 0, -1]
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "results.json").write_text("{}")
+    cfg = parse(
+        evaluate.EvalConfig, ["--merge", str(tmp_path / "a"), "--out", "o"], prog="vln-eval"
+    )
+    assert cfg.merge == (tmp_path / "a",) and cfg.out == Path("o")
+    nav = "--variant hnr_lookahead --panels p --episode-id 17 --house h.glb --no-cloud --up y"
+    cfg = parse(navigate.NavigateConfig, shlex.split(nav), prog="vln-navigate")
+    assert (cfg.variant, cfg.panels, cfg.episode_id, cfg.house) == (
+        "hnr_lookahead",
+        Path("p"),
+        "17",
+        Path("h.glb"),
+    )
+    assert cfg.no_cloud and cfg.up_axis == "+y" and not cfg.quiet
 
 
 def test_train_cli_help_lists_config_fields(capsys):
     from vln_policy.cli import train
 
-    with pytest.raises(SystemExit):
-        train.main(["policy", "--help"])
+    try:  # an argparse main exits, a hnr_taichi.cli one returns the status
+        code = train.main(["policy", "--help"])
+    except SystemExit as exc:
+        code = exc.code
+    assert code == 0
     text = capsys.readouterr().out
     assert "--teacher-start" in text and "--variant" in text
 

@@ -445,7 +445,7 @@ def test_merge_of_an_old_report_takes_paths_from_the_episode_file(runs, tmp_path
 @pytest.mark.parametrize(
     ("extra", "option", "expected"),
     [
-        (["--instructions", "shuffled"], "--instructions", "invalid choice: 'shuffled'"),
+        (["--instructions", "shuffled"], "--instructions", "invalid choice 'shuffled'"),
         (["--instructions", "swapped", "--swap-min-goal-distance", "-1"], "", ">= 0"),
         (["--instructions", "both", "--swap-min-goal-distance", "nan"], "", "got nan"),
         (["--instructions", "swapped", "--swap-seed", "-2"], "", "got -2"),
@@ -454,12 +454,11 @@ def test_merge_of_an_old_report_takes_paths_from_the_episode_file(runs, tmp_path
 )
 def test_bad_option_values_name_the_option(tiny, tmp_path, capsys, extra, option, expected):
     argv = [*tiny["common"], *extra, "--out", str(tmp_path)]
-    try:
-        code = evaluate.main(argv)
-    except SystemExit as exc:  # argparse's own errors
-        code = exc.code
-    assert code == 2
+    assert evaluate.main(argv) == 2
     err = capsys.readouterr().err
     name = option or next(a for a in extra if a.startswith("--swap"))
     assert name in err and expected in err, err
+    if "shuffled" not in extra:  # the settings' own checks: one line (tyro's choices: a box)
+        (line,) = err.strip().splitlines()
+        assert line.startswith("vln-eval: error: "), err
     assert not (tmp_path / "results.json").exists()

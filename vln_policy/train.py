@@ -477,9 +477,9 @@ class WaypointTrainConfig:
     """Settings of `train_waypoints`."""
 
     out: str = "runs/waypoints"  # run folder
-    train_scenes: tuple[str, ...] = tuple(f"house_s{s}_r6" for s in range(100, 108))  # houses
+    train_scenes: tuple[str, ...] = tuple(f"house_s{s}_r6" for s in range(100, 108))  # train houses
     train_houses_dir: str | None = None  # specs of the train houses (None: regenerate by seed)
-    val_scenes: tuple[str, ...] = tuple(f"house_s{s}_r6" for s in range(1000, 1004))  # held out
+    val_scenes: tuple[str, ...] = tuple(f"house_s{s}_r6" for s in range(1000, 1004))  # eval houses
     val_houses_dir: str | None = "assets/episodes/houses"  # specs of the held-out houses
     samples_per_house: int = 120  # training panoramas per train house
     val_samples_per_house: int = 40  # evaluation panoramas per held-out house

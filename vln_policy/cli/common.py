@@ -1,16 +1,17 @@
-"""Shared loading for the vln command lines: default asset paths, checkpoints with clear
-fallbacks (a missing checkpoint is named together with the command that creates it)."""
+"""Shared loading for the vln command lines: default asset paths, the model and agent options
+of vln-navigate and vln-eval (`ModelOptions`), checkpoints with clear fallbacks (a missing
+checkpoint is named together with the command that creates it)."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, get_args
 
 import torch
+import tyro
 
 from hnr_taichi.assets import assets_dir
 from vln_policy.agent import VARIANTS, AgentConfig, NavigationModels
@@ -23,8 +24,12 @@ __all__ = [
     "DEFAULT_HNR",
     "DEFAULT_WAYPOINTS",
     "LoadedSetup",
+    "Flag",
+    "FolderOrNone",
+    "ModelOptions",
+    "Variant",
+    "WaypointSource",
     "default_policy_path",
-    "add_model_arguments",
     "load_setup",
 ]
 
@@ -61,41 +66,62 @@ def default_policy_path(variant: str) -> Path:
     return ASSETS / "policy" / f"policy_{variant}.pt"
 
 
-def add_model_arguments(p: argparse.ArgumentParser) -> None:
-    """Options shared by vln-navigate and vln-eval."""
-    p.add_argument(
-        "--policy",
-        type=Path,
-        default=None,
-        help="policy checkpoint (default: assets/policy/policy_<variant>.pt, "
-        "else assets/policy/policy_single_view.pt)",
-    )
-    p.add_argument(
-        "--waypoints",
-        type=Path,
-        default=DEFAULT_WAYPOINTS,
-        help="waypoint predictor checkpoint (missing: the occupancy-grid oracle is used)",
-    )
-    p.add_argument("--hnr", type=Path, default=DEFAULT_HNR, help="HNR checkpoint")
-    p.add_argument(
-        "--clip",
-        default=None,
-        help="CLIP weights spec (default: the one the policy was trained with)",
-    )
-    p.add_argument(
-        "--waypoint-source",
-        choices=("auto", "predictor", "occupancy"),
-        default="auto",
-        help="candidates from the depth predictor or the occupancy-grid oracle (auto: "
-        "predictor when its checkpoint exists)",
-    )
-    p.add_argument("--max-decisions", type=int, default=15, help="policy decisions per episode")
-    p.add_argument(
-        "--candidate-only",
-        action="store_true",
-        help="score candidates only (no path-branch max over lookahead nodes)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed (random fallback weights)")
+Flag = Annotated[bool, tyro.conf.FlagCreatePairsOff]
+"""A boolean option given as a bare flag (``--quiet``), with no ``--no-quiet`` twin."""
+
+FolderOrNone = Annotated[Path | None, tyro.conf.arg(metavar="DIR")]
+"""An optional folder option, shown as ``--option DIR``."""
+
+Variant = Literal["single_view", "hnr_lookahead", "gt_lookahead"]
+"""A candidate representation (`vln_policy.agent.VARIANTS`) as a command-line choice."""
+
+if get_args(Variant) != VARIANTS:  # pragma: no cover - a variant added to the agent only
+    raise ImportError(f"Variant {get_args(Variant)} does not list the agent's VARIANTS {VARIANTS}")
+
+WaypointSource = Literal["auto", "predictor", "occupancy"]
+"""``--waypoint-source``: the agent's candidate sources, or auto (the predictor when its
+checkpoint exists, else the occupancy-grid oracle)."""
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """The model and agent options shared by vln-navigate and vln-eval (flat flags of the
+    commands that inherit it): the checkpoints and how the agent uses them.
+
+    A checkpoint that is not there is replaced by a fallback the run reports (no policy: a
+    randomly initialised one; no waypoint predictor: the occupancy-grid oracle; no HNR: a
+    randomly initialised HNRConfig.small()), except a ``--policy`` given explicitly.
+    """
+
+    policy: Path | None = None  # policy checkpoint (None: assets/policy/policy_<variant>.pt)
+    waypoints: Path = DEFAULT_WAYPOINTS  # waypoint predictor (missing: the occupancy-grid oracle)
+    hnr: Path = DEFAULT_HNR  # HNR checkpoint (hnr_lookahead)
+    clip: str | None = None  # CLIP weights spec (None: the one the policy was trained with)
+    waypoint_source: WaypointSource = "auto"  # candidate source (auto: the predictor if it exists)
+    max_decisions: int = 15  # policy decisions per episode
+    candidate_only: Flag = False  # score candidates only (no path-branch max over lookahead nodes)
+    seed: int = 0  # seed of the random fallback weights
+
+    def __post_init__(self) -> None:
+        if self.waypoint_source not in get_args(WaypointSource):
+            raise ValueError(
+                f"--waypoint-source: expected one of {get_args(WaypointSource)}, "
+                f"got {self.waypoint_source!r}"
+            )
+        d = self.max_decisions
+        if isinstance(d, bool) or not isinstance(d, int) or d < 1:
+            raise ValueError(f"--max-decisions: expected an int >= 1, got {d!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"--seed: expected an int, got {self.seed!r}")
+        if self.clip is not None and not self.clip.strip():
+            raise ValueError(f"--clip: expected a CLIP weights spec, got {self.clip!r}")
+
+    def load(self, variant: str, **overrides: Any) -> LoadedSetup:
+        """`load_setup` of ``variant`` with these options; ``overrides`` replace some of them
+        (e.g. ``policy=``, ``candidate_only=`` of one evaluated configuration)."""
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(ModelOptions)}
+        kw.update(overrides)
+        return load_setup(variant, **kw)
 
 
 @dataclass

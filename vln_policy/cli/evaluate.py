@@ -49,27 +49,22 @@ reference points at its forward step (the generator's construction of the shippe
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, get_args
 
+import tyro
+
+from hnr_taichi.cli import CommandLineError, run_command
 from vln_policy import metrics as vm
 from vln_policy.agent import VARIANTS
-from vln_policy.cli.common import (
-    ASSETS,
-    DEFAULT_EPISODES,
-    DEFAULT_HOUSES,
-    add_model_arguments,
-    load_setup,
-)
-from vln_policy.cli.scenes import References, SceneWorlds, add_scene_arguments, find_ground_truth
+from vln_policy.cli.common import ASSETS, Flag, ModelOptions, Variant
+from vln_policy.cli.scenes import References, SceneOptions, SceneWorlds, find_ground_truth
 from vln_policy.episodes.r2r import Episode
 from vln_policy.episodes.swap import (
     DEFAULT_MIN_GOAL_DISTANCE,
@@ -81,8 +76,9 @@ from vln_policy.episodes.swap import (
 )
 
 __all__ = [
+    "EvalConfig",
+    "evaluate",
     "main",
-    "build_parser",
     "markdown_table",
     "paired_differences",
     "instruction_differences",
@@ -90,8 +86,12 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-INSTRUCTION_MODES = ("true", "swapped", "both")
+PROG = "vln-eval"
+
+InstructionMode = Literal["true", "swapped", "both"]
 """``--instructions``: each episode's own instruction, another path's, or both runs."""
+
+INSTRUCTION_MODES = get_args(InstructionMode)
 
 SWAP_SUFFIX = " (swapped instructions)"
 """Appended to the label of a configuration run with swapped instructions."""
@@ -120,84 +120,118 @@ class RunSpec:
             )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vln-eval", description=__doc__.split("\n")[0])
-    p.add_argument("--episodes", type=Path, default=DEFAULT_EPISODES, help="R2R-CE episode file")
-    p.add_argument(
-        "--ground-truth",
-        type=Path,
-        default=None,
-        help="dense ground-truth file for nDTW (default: <episodes>_gt.json.gz beside the "
-        "episode file; episodes without a record get the geodesic path through their "
-        "reference points at the agent's forward step)",
-    )
-    p.add_argument("--houses-dir", type=Path, default=DEFAULT_HOUSES, help="house specs folder")
-    add_scene_arguments(p)
-    p.add_argument(
-        "--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS), help="variants to run"
-    )
-    p.add_argument("--episode-ids", nargs="+", default=None, help="only these episode ids")
-    p.add_argument("--limit", type=int, default=None, help="only the first N episodes")
-    p.add_argument(
-        "--shard",
-        default=None,
-        metavar="I/N",
-        help="only episodes k with k %% N == I (after --limit): run N processes, then --merge",
-    )
-    p.add_argument("--batch-size", type=int, default=4, help="episodes run in lock-step")
-    p.add_argument(
-        "--lookahead-ablation",
-        action="store_true",
-        help="also run the lookahead variants with candidate scores only",
-    )
-    p.add_argument(
-        "--target-ablation",
-        action="store_true",
-        help="also run the hard-target checkpoints assets/policy/policy_<variant>_hard.pt",
-    )
-    p.add_argument(
-        "--label",
-        default=None,
-        help="row label of the (single) configuration, e.g. 'single-view, hard target'",
-    )
-    p.add_argument(
-        "--instructions",
-        choices=INSTRUCTION_MODES,
-        default="true",
-        help="'true': each episode's own instruction; 'swapped': another path's instruction "
-        "from the same house (the row label gets '" + SWAP_SUFFIX.strip() + "'); 'both': "
-        "each configuration both ways, with the paired difference",
-    )
-    p.add_argument(
-        "--swap-seed", type=int, default=0, help="seed of the donor choice (swapped instructions)"
-    )
-    p.add_argument(
-        "--swap-min-goal-distance",
-        type=float,
-        default=DEFAULT_MIN_GOAL_DISTANCE,
-        metavar="M",
-        help="a donor path's goal lies more than M metres (straight line, a lower bound of the "
-        "geodesic) from the episode's goal",
-    )
-    p.add_argument("--n-bootstrap", type=int, default=1000, help="bootstrap resamples (of paths)")
-    p.add_argument(
-        "--merge",
-        nargs="+",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="merge the results.json of earlier runs (no episode is run); the first "
-        "configuration with true (swapped) instructions is the baseline of the paired "
-        "differences of the true (swapped) rows; swapped rows are paired with their true rows",
-    )
-    add_model_arguments(p)
-    p.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    return p
+Metres = Annotated[float, tyro.conf.arg(metavar="M")]
+"""A distance option in metres, shown as ``--option M``."""
+
+Shard = Annotated[str | None, tyro.conf.arg(metavar="I/N")]
+"""``--shard I/N``: this process's share of the episodes."""
+
+Folders = Annotated[tuple[Path, ...] | None, tyro.conf.arg(metavar="DIR [DIR ...]")]
+"""Folders, shown as ``--option DIR [DIR ...]``."""
 
 
-def _specs(args) -> tuple[list[RunSpec], list[str]]:
+@dataclass(frozen=True)
+class EvalConfig(ModelOptions, SceneOptions):
+    """Compare candidate representations on an episode set.
+
+    Runs every configuration on the episodes and writes OUT/results.json, OUT/results.md and
+    OUT/results.png: TL, NE, OSR, SR, SPL, nDTW, SDTW with 95 % path-bootstrap intervals, the
+    seconds per step, and paired differences against the first configuration. Episodes that
+    cannot run are reported as failed and excluded.
+
+    Parallel runs: --shard I/N runs every N-th episode; --merge DIR ... combines earlier runs'
+    DIR/results.json into one report (no episode is run).
+
+    Instruction use: --instructions swapped gives every episode another path's instruction from
+    the same house (the row label gets "(swapped instructions)"); both runs each configuration
+    both ways and reports swapped minus true.
+    """
+
+    variants: tuple[Variant, ...] = VARIANTS  # variants to run
+    episode_ids: tuple[str, ...] | None = None  # only these episode ids
+    limit: int | None = None  # only the first N episodes
+    shard: Shard = None  # only the episodes k with k % N == I (after --limit)
+    batch_size: int = 4  # episodes run in lock-step
+    lookahead_ablation: Flag = False  # also the lookahead variants with candidate scores only
+    target_ablation: Flag = False  # also the hard-target assets/policy/policy_<variant>_hard.pt
+    label: str | None = None  # row label of the (single) configuration
+    instructions: InstructionMode = "true"  # own instructions, another path's, or both runs
+    swap_seed: int = 0  # seed of the donor choice (swapped instructions)
+    swap_min_goal_distance: Metres = DEFAULT_MIN_GOAL_DISTANCE  # donor goal > M m away (straight)
+    n_bootstrap: int = 1000  # bootstrap resamples (of paths)
+    merge: Folders = None  # merge the DIR/results.json of earlier runs (no episode is run)
+    out: Path = Path("outputs/eval")  # output folder
+    quiet: Flag = False  # no progress bar
+    verbose: Annotated[Flag, tyro.conf.arg(aliases=("-v",))] = False  # debug logging
+
+    def __post_init__(self) -> None:
+        SceneOptions.__post_init__(self)
+        ModelOptions.__post_init__(self)
+        if not self.variants or any(v not in VARIANTS for v in self.variants):
+            raise ValueError(
+                f"--variants: expected one or more of {VARIANTS}, got {self.variants!r}"
+            )
+        if self.episode_ids is not None and not self.episode_ids:
+            raise ValueError("--episode-ids: expected at least one episode id, got none")
+        for name, value in (
+            ("--limit", self.limit),
+            ("--batch-size", self.batch_size),
+            ("--n-bootstrap", self.n_bootstrap),
+        ):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+                raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+            if value is not None and value < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {value}")
+        if self.shard is not None:
+            _parse_shard(self.shard)
+        if self.instructions not in INSTRUCTION_MODES:
+            raise ValueError(
+                f"--instructions: expected one of {INSTRUCTION_MODES}, got {self.instructions!r}"
+            )
+        self.swap_config()
+        if self.label is not None:
+            if not self.label.strip():
+                raise ValueError(f"--label: expected a row label, got {self.label!r}")
+            lookahead = [v for v in self.variants if v != "single_view"]
+            if len(self.variants) != 1 or (self.lookahead_ablation and lookahead):
+                raise ValueError(
+                    "--label: expected one configuration to label (one of --variants, no "
+                    f"--lookahead-ablation of a lookahead variant), got --variants "
+                    f"{' '.join(self.variants)}"
+                    + (" with --lookahead-ablation" if self.lookahead_ablation else "")
+                )
+        if self.merge is not None:
+            if not self.merge:
+                raise ValueError("--merge: expected at least one vln-eval output folder, got none")
+            for d in self.merge:
+                if not (Path(d) / "results.json").is_file():
+                    raise ValueError(
+                        f"--merge: expected {Path(d) / 'results.json'} (a vln-eval output), "
+                        "not found"
+                    )
+
+    def swap_config(self) -> SwapConfig:
+        """`SwapConfig` from ``--swap-seed`` and ``--swap-min-goal-distance`` (errors name the
+        option)."""
+        try:
+            return SwapConfig(seed=self.swap_seed, min_goal_distance=self.swap_min_goal_distance)
+        except ValueError as exc:
+            msg = str(exc)
+            for field, option in (
+                ("min_goal_distance", "--swap-min-goal-distance"),
+                ("seed", "--swap-seed"),
+            ):
+                if msg.startswith(field + ":"):
+                    msg = option + msg[len(field) :]
+            raise ValueError(msg) from None
+
+    @property
+    def shard_index(self) -> tuple[int, int] | None:
+        """``--shard I/N`` as ``(I, N)``; None without it."""
+        return None if self.shard is None else _parse_shard(self.shard)
+
+
+def _specs(args: EvalConfig) -> tuple[list[RunSpec], list[str]]:
     specs, notes = [], []
     for v in args.variants:
         specs.append(RunSpec(LABELS[v], v, args.policy, args.candidate_only))
@@ -421,7 +455,7 @@ def _swapped_episodes(
 
 def _run_spec(
     spec: RunSpec,
-    args,
+    args: EvalConfig,
     episodes,
     gts,
     worlds,
@@ -432,17 +466,7 @@ def _run_spec(
     from vln_policy.agent import LookaheadAgent
     from vln_policy.env import EnvConfig, VLNEnv
 
-    setup = load_setup(
-        spec.variant,
-        spec.policy,
-        args.waypoints,
-        args.hnr,
-        args.clip,
-        args.waypoint_source,
-        args.max_decisions,
-        spec.candidate_only,
-        args.seed,
-    )
+    setup = args.load(spec.variant, policy=spec.policy, candidate_only=spec.candidate_only)
     swapped = spec.instructions == "swapped"
     if swapped:
         if swap is None or lookup is None:
@@ -531,56 +555,31 @@ def _is_skipped(reason: str) -> bool:
     return reason.startswith("no donor instruction")
 
 
-def _swap_config(args) -> SwapConfig:
-    """`SwapConfig` from the options; errors name the option."""
-    try:
-        return SwapConfig(seed=args.swap_seed, min_goal_distance=args.swap_min_goal_distance)
-    except ValueError as exc:
-        msg = str(exc)
-        for field, option in (
-            ("min_goal_distance", "--swap-min-goal-distance"),
-            ("seed", "--swap-seed"),
-        ):
-            if msg.startswith(field + ":"):
-                msg = option + msg[len(field) :]
-        raise ValueError(msg) from None
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """``vln-eval`` (``--help`` lists the options); returns the exit status: 0, 2 for a bad
+    command line, 1 for an input that cannot be used (an episode file or a results.json that
+    cannot be read), each with one line on stderr."""
+    return run_command(PROG, EvalConfig, evaluate, argv)
+
+
+def evaluate(cfg: EvalConfig) -> int:
+    """The evaluation of ``cfg`` (or the merge of ``cfg.merge``); writes the report to
+    ``cfg.out`` and returns 0."""
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
+        level=logging.DEBUG if cfg.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    if args.n_bootstrap < 1:
-        print(
-            f"vln-eval: error: --n-bootstrap: expected an int >= 1, got {args.n_bootstrap}",
-            file=sys.stderr,
-        )
-        return 2
-    if args.merge is not None:
-        try:
-            return _merge(args)
-        except (ValueError, FileNotFoundError, KeyError) as exc:
-            print(f"vln-eval: error: {exc}", file=sys.stderr)
-            return 2
-    if args.limit is not None and args.limit < 1:
-        print(f"vln-eval: error: --limit: expected an int >= 1, got {args.limit}", file=sys.stderr)
-        return 2
-    try:
-        return _main(args)
-    except (ValueError, FileNotFoundError, TypeError, KeyError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"vln-eval: error: {msg}", file=sys.stderr)
-        return 2
+    if cfg.merge is not None:
+        return _merge(cfg)
+    return _main(cfg)
 
 
-def _main(args) -> int:
+def _main(args: EvalConfig) -> int:
     import hnr_taichi
     from vln_policy.episodes import read_episodes, read_ground_truth
 
     modes = ["true", "swapped"] if args.instructions == "both" else [args.instructions]
-    swap_cfg = _swap_config(args) if "swapped" in modes else None  # before any slow work
+    swap_cfg = args.swap_config() if "swapped" in modes else None
     hnr_taichi.init()
     t0 = time.perf_counter()
     # lenient: a bad episode (empty or too long instruction, bad pose, ...) is reported as
@@ -603,19 +602,22 @@ def _main(args) -> int:
     if args.limit is not None:
         episodes = episodes[: args.limit]
     n_selected = len(episodes)
-    if args.shard is not None:
-        i, n = _parse_shard(args.shard)
+    if args.shard_index is not None:
+        i, n = args.shard_index
         episodes = episodes[i::n]
     # donors come from the whole file, so every shard and subset sees the same mapping
     swap = swap_instructions(eps, swap_cfg) if swap_cfg is not None else None
     gt_path = find_ground_truth(args.episodes, args.ground_truth)
     gts = References(read_ground_truth(gt_path) if gt_path is not None else None)
-    worlds = SceneWorlds(args.houses_dir, args.scenes_dir, args.up, args.episodes)
+    worlds = SceneWorlds(args.houses_dir, args.scenes_dir, args.up_axis, args.episodes)
     specs, notes = _specs(args)
     notes.append(gts.note(gt_path, args.episodes))
     if args.label is not None:
-        if len(specs) != 1:
-            raise ValueError(f"--label: expected one configuration to label, got {len(specs)}")
+        if len(specs) != 1:  # a hard-target row of --target-ablation
+            raise CommandLineError(
+                f"--label: expected one configuration to label, got {len(specs)}: "
+                + ", ".join(repr(sp.name) for sp in specs)
+            )
         specs = [RunSpec(args.label, specs[0].variant, specs[0].policy, specs[0].candidate_only)]
     specs = [
         dataclasses.replace(sp, name=sp.name + SWAP_SUFFIX, instructions=m)
@@ -797,7 +799,7 @@ def _combine_rows(
     return row
 
 
-def _merge(args) -> int:
+def _merge(args: EvalConfig) -> int:
     """``--merge``: one report from several runs' results.json (same episode file); rows of
     the same configuration from ``--shard`` runs are combined into one; every summary is
     recomputed with the path bootstrap."""

@@ -24,10 +24,10 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,30 +35,54 @@ import torch
 import torch.nn.functional as F
 
 from hnr_taichi import geometry
+from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_json
 from vln_policy.cli.common import DEFAULT_EPISODES, DEFAULT_HNR, DEFAULT_HOUSES, DEFAULT_WAYPOINTS
 
-__all__ = ["build_parser", "evaluate_lookahead_depth", "main"]
+__all__ = ["LookaheadDepthConfig", "evaluate_lookahead_depth", "main", "run"]
+
+PROG = "eval_lookahead_depth"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="eval_lookahead_depth",
-        description="Waypoint recall of the predictor on HNR's predicted depth vs real depth.",
-    )
-    p.add_argument("--episodes", type=Path, default=DEFAULT_EPISODES)
-    p.add_argument("--houses-dir", type=Path, default=DEFAULT_HOUSES)
-    p.add_argument("--hnr", type=Path, default=DEFAULT_HNR)
-    p.add_argument("--waypoints", type=Path, default=DEFAULT_WAYPOINTS)
-    p.add_argument("--clip", default="synthetic", help="CLIP spec (as everywhere)")
-    p.add_argument("--limit", type=int, default=40, help="first N episodes (default 40)")
-    p.add_argument("--observed", type=int, default=2, help="observed path nodes (default 2)")
-    p.add_argument("--resolutions", type=int, nargs="+", default=[8, 12, 16])
-    p.add_argument("--upsample", type=int, default=64)
-    p.add_argument("--view-resolution", type=int, default=112)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", type=Path, default=Path("outputs/lookahead_depth.json"))
-    return p
+@dataclass(frozen=True)
+class LookaheadDepthConfig:
+    """Waypoint recall of the predictor on HNR's predicted depth vs real depth.
+
+    For each episode: real panoramas at the first --observed reference-path nodes, HNR's
+    predicted panorama at the next node, and the waypoint predictor's recall of the occupancy
+    grid's navigable openings there on each depth source (real, real 16 x 16, HNR's RGB-D
+    branch at each of --resolutions, the feature branch's 7 x 7), with the depth error and the
+    seconds per panorama. Writes the summary to --out (JSON).
+    """
+
+    episodes: Path = DEFAULT_EPISODES  # R2R-CE episode file
+    houses_dir: Path = DEFAULT_HOUSES  # folder of house specs / meshes
+    hnr: Path = DEFAULT_HNR  # HNR checkpoint
+    waypoints: Path = DEFAULT_WAYPOINTS  # waypoint predictor checkpoint
+    clip: str = "synthetic"  # CLIP weights spec (hnr_taichi.clip.load_clip)
+    limit: int = 40  # the first N episodes
+    observed: int = 2  # observed reference-path nodes before the predicted one
+    resolutions: tuple[int, ...] = (8, 12, 16)  # sides of HNR's RGB-D depth per view
+    upsample: int = 64  # side the rendered depth is upsampled to for the predictor
+    view_resolution: int = 112  # side of the real views in pixels
+    threads: int = 1  # torch CPU threads
+    out: Path = Path("outputs/lookahead_depth.json")  # output JSON file
+
+    def __post_init__(self) -> None:
+        for name, value in (
+            ("--limit", self.limit),
+            ("--observed", self.observed),
+            ("--upsample", self.upsample),
+            ("--view-resolution", self.view_resolution),
+            ("--threads", self.threads),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+        res = self.resolutions
+        if not res or any(isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in res):
+            raise ValueError(f"--resolutions: expected ints >= 1, got {list(res)!r}")
+        if not self.clip.strip():
+            raise ValueError(f"--clip: expected a CLIP weights spec, got {self.clip!r}")
 
 
 def _heading(a: np.ndarray, b: np.ndarray) -> float:
@@ -163,15 +187,20 @@ def evaluate_lookahead_depth(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """The command line (``--help`` lists the options); returns the exit status: 0, 2 for a
+    bad command line, 1 for an input that cannot be used, each with one line on stderr."""
+    return run_command(PROG, LookaheadDepthConfig, run, argv)
+
+
+def run(args: LookaheadDepthConfig) -> int:
+    """Load the models of ``args``, run `evaluate_lookahead_depth`, write and print the
+    summary; returns 0."""
     from hnr_taichi.clip import ClipEncoder, load_clip
     from vln_policy.checkpoints import load_hnr
     from vln_policy.episodes.generator import world_for_scene
     from vln_policy.episodes.r2r import read_episodes
     from vln_policy.waypoints import load_waypoint_predictor
 
-    if args.limit < 1:
-        raise SystemExit(f"--limit: expected an int >= 1, got {args.limit}")
     torch.set_num_threads(args.threads)
     eps = read_episodes(args.episodes).episodes[: args.limit]
     worlds: dict[str, object] = {}
@@ -189,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         load_hnr(args.hnr),
         load_waypoint_predictor(args.waypoints),
         observed=args.observed,
-        resolutions=args.resolutions,
+        resolutions=list(args.resolutions),
         upsample=args.upsample,
         view_resolution=args.view_resolution,
     )

@@ -21,85 +21,65 @@ Examples::
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
+import tyro
 
+from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_json
-from vln_policy.agent import VARIANTS, EpisodeResult
-from vln_policy.cli.common import (
-    DEFAULT_EPISODES,
-    DEFAULT_HOUSES,
-    add_model_arguments,
-    load_setup,
-)
+from vln_policy.agent import EpisodeResult
+from vln_policy.cli.common import Flag, FolderOrNone, ModelOptions, Variant
 from vln_policy.cli.progress import DecisionProgress, end_reason
-from vln_policy.cli.scenes import References, add_scene_arguments, find_ground_truth
+from vln_policy.cli.scenes import References, SceneOptions, find_ground_truth
 
-__all__ = ["main", "build_parser", "draw_map", "draw_cloud"]
+__all__ = ["NavigateConfig", "main", "navigate", "draw_map", "draw_cloud"]
 
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vln-navigate", description=__doc__.split("\n")[0])
-    p.add_argument("--episodes", type=Path, default=DEFAULT_EPISODES, help="R2R-CE episode file")
-    p.add_argument(
-        "--ground-truth",
-        type=Path,
-        default=None,
-        help="dense ground-truth file for nDTW (default: <episodes>_gt.json.gz when present; "
-        "else the geodesic path through the reference points at the agent's forward step)",
-    )
-    p.add_argument("--episode-id", default=None, help="episode id (default: the first one)")
-    p.add_argument(
-        "--houses-dir", type=Path, default=DEFAULT_HOUSES, help="folder of house specs / meshes"
-    )
-    add_scene_arguments(p)
-    p.add_argument(
-        "--house",
-        type=Path,
-        default=None,
-        help="house mesh (.glb, any trimesh format) or house spec (.json) to use instead of "
-        "the episode's scene",
-    )
-    p.add_argument(
-        "--variant",
-        choices=("auto", *VARIANTS),
-        default="auto",
-        help="candidate representation (auto: the shipped policy's variant)",
-    )
-    add_model_arguments(p)
-    p.add_argument("--out", type=Path, default=Path("outputs/navigate"), help="output folder")
-    p.add_argument("--no-cloud", action="store_true", help="skip the feature cloud picture")
-    p.add_argument(
-        "--panels",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="write a picture per decision to DIR/episode_<id>/: the observed panorama, each "
-        "candidate's real and predicted views side by side, the policy's probabilities and "
-        "the map so far (slower: renders the candidates' views)",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    return p
+PROG = "vln-navigate"
 
 
-def _load_world(args, episode):
+@dataclass(frozen=True)
+class NavigateConfig(ModelOptions, SceneOptions):
+    """Run one VLN episode with the lookahead policy and draw it.
+
+    Prints TL, NE, OSR, SR, SPL, nDTW, SDTW and writes OUT/map_<id>.png (top-down map),
+    OUT/cloud_<id>.png (the episode's feature cloud) and OUT/navigate_<id>.json. A missing
+    checkpoint is named, with the command that creates it, and replaced by a reported fallback.
+    """
+
+    episode_id: str | None = None  # episode id (None: the first one)
+    house: Path | None = None  # house mesh (.glb, ...) or spec (.json) to use instead of the scene
+    variant: Literal["auto", Variant] = "auto"  # candidate representation (auto: the policy's)
+    out: Path = Path("outputs/navigate")  # output folder
+    no_cloud: Flag = False  # skip the feature cloud picture
+    panels: FolderOrNone = None  # also a picture per decision, in DIR/episode_<id>/
+    quiet: Flag = False  # no progress bar
+    verbose: Annotated[Flag, tyro.conf.arg(aliases=("-v",))] = False  # debug logging
+
+    def __post_init__(self) -> None:
+        SceneOptions.__post_init__(self)
+        ModelOptions.__post_init__(self)
+        if self.episode_id is not None and not str(self.episode_id).strip():
+            raise ValueError(f"--episode-id: expected an episode id, got {self.episode_id!r}")
+
+
+def _load_world(cfg: NavigateConfig, episode):
     from hnr_taichi.world import World, load_house_spec
     from vln_policy.episodes.generator import world_for_scene
 
-    if args.house is None:
-        return world_for_scene(episode.scene_id, args.houses_dir, args.scenes_dir, args.up)
-    if not args.house.is_file():
-        raise FileNotFoundError(f"--house: expected an existing mesh or spec, got {args.house}")
-    if args.house.suffix == ".json":
-        return World.from_spec(load_house_spec(args.house), name=args.house.stem)
-    return World.from_file(args.house, up=args.up)
+    if cfg.house is None:
+        return world_for_scene(episode.scene_id, cfg.houses_dir, cfg.scenes_dir, cfg.up_axis)
+    if not cfg.house.is_file():
+        raise FileNotFoundError(f"--house: expected an existing mesh or spec, got {cfg.house}")
+    if cfg.house.suffix == ".json":
+        return World.from_spec(load_house_spec(cfg.house), name=cfg.house.stem)
+    return World.from_file(cfg.house, up=cfg.up_axis)
 
 
 def draw_map(
@@ -165,66 +145,57 @@ def draw_cloud(cloud_npz: Path, path: Path, floor_z: float, trajectory: np.ndarr
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """``vln-navigate`` (``--help`` lists the options); returns the exit status: 0, 2 for a
+    bad command line, 1 for an input that cannot be used (a missing episode or file, a
+    checkpoint of another model), each with one line on stderr."""
+    return run_command(PROG, NavigateConfig, navigate, argv)
+
+
+def navigate(cfg: NavigateConfig) -> int:
+    """Run and draw the episode of ``cfg`` (the module docstring); returns 0."""
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
+        level=logging.DEBUG if cfg.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    t_start = time.perf_counter()
-    try:
-        return _run(args, t_start)
-    except (ValueError, FileNotFoundError, TypeError, KeyError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"vln-navigate: error: {msg}", file=sys.stderr)
-        return 2
+    return _run(cfg, time.perf_counter())
 
 
-def _run(args, t_start: float) -> int:
+def _run(cfg: NavigateConfig, t_start: float) -> int:
     import hnr_taichi
     from vln_policy.agent import LookaheadAgent
     from vln_policy.env import EnvConfig, VLNEnv
     from vln_policy.episodes import read_episodes, read_ground_truth
 
     hnr_taichi.init()
-    episodes = read_episodes(args.episodes)
-    if args.episode_id is None:
+    episodes = read_episodes(cfg.episodes)
+    if cfg.episode_id is None:
         episode = next(iter(episodes))
     else:
-        episode = episodes.get(args.episode_id)
-    gt_path = find_ground_truth(args.episodes, args.ground_truth)
+        episode = episodes.get(cfg.episode_id)
+    gt_path = find_ground_truth(cfg.episodes, cfg.ground_truth)
     refs = References(read_ground_truth(gt_path) if gt_path is not None else None)
-    variant = args.variant
+    variant = cfg.variant
     if variant == "auto":
-        variant = _auto_variant(args.policy)
-    setup = load_setup(
-        variant,
-        args.policy,
-        args.waypoints,
-        args.hnr,
-        args.clip,
-        args.waypoint_source,
-        args.max_decisions,
-        args.candidate_only,
-        args.seed,
-    )
+        variant = _auto_variant(cfg.policy)
+    setup = cfg.load(variant)
     for note in setup.notes:
         print(note)
-    world = _load_world(args, episode)
+    world = _load_world(cfg, episode)
     gt = refs.get(episode, world)
     if refs.n_built:
-        print(refs.note(gt_path, args.episodes))
+        print(refs.note(gt_path, cfg.episodes))
     env = VLNEnv(world, episode, EnvConfig(resolution=112), ground_truth=gt)
-    agent = LookaheadAgent(setup.models, setup.config, keep_cloud=not args.no_cloud)
+    agent = LookaheadAgent(setup.models, setup.config, keep_cloud=not cfg.no_cloud)
     t_load = time.perf_counter() - t_start
     print(f"episode {episode.episode_id} in {world.name} ({variant}): {episode.instruction_text}")
     budget = setup.config.max_decisions
-    bar = DecisionProgress(budget, enabled=not args.quiet)
+    bar = DecisionProgress(budget, enabled=not cfg.quiet)
     panels = None
-    if args.panels is not None:
+    if cfg.panels is not None:
         from vln_policy.panels import DecisionPanels
 
         panels = DecisionPanels(
-            args.panels, setup.models, variant, success_distance=env.config.success_distance
+            cfg.panels, setup.models, variant, success_distance=env.config.success_distance
         )
 
     def progress(decision: int, n_active: int) -> None:
@@ -245,29 +216,29 @@ def _run(args, t_start: float) -> int:
     else:
         vals = {}
         print(f"episode failed: {m.reason}")
-    args.out.mkdir(parents=True, exist_ok=True)
+    cfg.out.mkdir(parents=True, exist_ok=True)
     map_png = draw_map(
         world,
         result,
         episode,
-        args.out / f"map_{episode.episode_id}.png",
+        cfg.out / f"map_{episode.episode_id}.png",
         env.config.success_distance,
         variant,
         budget,
     )
     print(f"wrote {map_png}")
     if panels is not None:
-        print(f"wrote {len(panels.written)} decision panels to {args.panels}")
+        print(f"wrote {len(panels.written)} decision panels to {cfg.panels}")
     cloud_png = None
-    if not args.no_cloud:
+    if not cfg.no_cloud:
         if result.cloud is None or len(result.cloud) == 0:
             print("feature cloud picture skipped: the cloud is empty", file=sys.stderr)
         else:
-            npz = result.cloud.save(args.out / f"cloud_{episode.episode_id}.npz")
+            npz = result.cloud.save(cfg.out / f"cloud_{episode.episode_id}.npz")
             try:
                 cloud_png = draw_cloud(
                     npz,
-                    args.out / f"cloud_{episode.episode_id}.png",
+                    cfg.out / f"cloud_{episode.episode_id}.png",
                     world.floor_z,
                     result.trajectory,
                 )
@@ -290,7 +261,7 @@ def _run(args, t_start: float) -> int:
         "cloud_png": str(cloud_png) if cloud_png else None,
         "panels": [str(p) for p in panels.written] if panels is not None else [],
     }
-    atomic_write_json(args.out / f"navigate_{episode.episode_id}.json", summary, indent=2)
+    atomic_write_json(cfg.out / f"navigate_{episode.episode_id}.json", summary, indent=2)
     print(
         f"{len(result.steps)} decisions, {result.n_actions} actions, "
         f"{result.seconds_per_step:.2f} s per step; loading {t_load:.1f} s, total {wall:.1f} s"

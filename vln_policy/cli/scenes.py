@@ -1,5 +1,8 @@
 """Scenes and nDTW references for the vln command lines: episode files from elsewhere.
 
+- `SceneOptions`: the options of vln-navigate and vln-eval that say where the episodes, their
+  ground truth and their scenes are (``--episodes``, ``--ground-truth``, ``--houses-dir``,
+  ``--scenes-dir``, ``--up``).
 - ``--scenes-dir DIR``: the scenes named in an episode file are mesh files in DIR (.glb, .gltf,
   .obj, .ply; `vln_policy.episodes.generator.scene_mesh_path`), loaded with ``--up``.
 - The dense ground-truth file of ``X.json.gz`` is ``--ground-truth`` or ``X_gt.json.gz`` beside
@@ -9,35 +12,52 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hnr_taichi.world.up_axis import UP_HELP, up_argument
+import numpy as np
+
+from hnr_taichi.world.up_axis import parse_up
+from vln_policy.cli.common import DEFAULT_EPISODES, DEFAULT_HOUSES, FolderOrNone
 from vln_policy.episodes.r2r import Episode, GroundTruth, GroundTruthSet
 
 __all__ = [
     "References",
+    "SceneOptions",
     "SceneWorlds",
-    "add_scene_arguments",
     "find_ground_truth",
 ]
 
 logger = logging.getLogger(__name__)
 
 
-def add_scene_arguments(p: argparse.ArgumentParser) -> None:
-    """``--scenes-dir`` and ``--up`` (shared by vln-navigate and vln-eval)."""
-    p.add_argument(
-        "--scenes-dir",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="folder of scene meshes (.glb, .gltf, .obj, .ply) named by the episodes' scene_id "
-        "(<scene>.glb or <scene>/<scene>.glb); instead of --houses-dir",
-    )
-    p.add_argument("--up", type=up_argument, default="auto", help=UP_HELP)
+@dataclass(frozen=True)
+class SceneOptions:
+    """Where the episodes, their dense ground truth and their scenes are: the options shared by
+    vln-navigate and vln-eval (flat flags of the commands that inherit it).
+
+    Without ``--ground-truth``, the nDTW reference is ``<episodes>_gt.json.gz`` beside the
+    episode file when present; episodes without a record get the geodesic path through their
+    reference points at the agent's forward step. ``--scenes-dir`` replaces ``--houses-dir``:
+    scene meshes named by the episodes' scene_id (``<scene>.glb`` or ``<scene>/<scene>.glb``,
+    also .gltf, .obj, .ply), loaded with ``--up``.
+    """
+
+    episodes: Path = DEFAULT_EPISODES  # R2R-CE episode file
+    ground_truth: Path | None = None  # dense ground truth for nDTW (None: <episodes>_gt.json.gz)
+    houses_dir: Path = DEFAULT_HOUSES  # folder of house specs / meshes
+    scenes_dir: FolderOrNone = None  # folder of scene meshes by scene_id, instead of --houses-dir
+    up: str = "auto"  # up axis of the scene meshes: auto, z, y, x, -z, -y, -x or 9 numbers (R)
+
+    def __post_init__(self) -> None:
+        parse_up(self.up)  # ValueError naming --up and what it expects
+
+    @property
+    def up_axis(self) -> str | np.ndarray:
+        """``up`` as `World.from_file` takes it: an axis name or a rotation ``[3, 3]``."""
+        return parse_up(self.up)
 
 
 def find_ground_truth(episodes: Path, given: Path | None) -> Path | None:

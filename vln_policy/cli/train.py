@@ -8,107 +8,80 @@ Examples::
     torchrun --nproc-per-node 2 -m vln_policy.cli.train policy --out runs/p2   # DDP (gloo)
     vln-train waypoints --out runs/waypoints
 
-Every field of `PolicyTrainConfig` / `WaypointTrainConfig` is an option (``--field-name``).
-Runs continue from ``<out>/checkpoint.pt`` when it exists; ``--resume`` requires it (a missing
-checkpoint is an error naming it, exit status 2), ``--no-resume`` starts over.
+Every field of `PolicyTrainConfig` / `WaypointTrainConfig` is an option (``--field-name``;
+booleans are ``--field`` / ``--no-field``, tuples take space-separated values, ``None`` is
+written ``None``), plus ``-v/--verbose``. Runs continue from ``<out>/checkpoint.pt`` when it
+exists; ``--resume`` requires it (a missing checkpoint is an error naming it, exit status 1),
+``--no-resume`` starts over. Exit status: 0 done, 2 a bad command line, 1 the job could not run.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
-import sys
-import typing
 from collections.abc import Sequence
+from typing import Annotated, Any
 
+import tyro
+
+from hnr_taichi.cli import run_command
 from vln_policy.train import PolicyTrainConfig, WaypointTrainConfig
 
-__all__ = ["main", "build_parser"]
+__all__ = ["PolicyCommand", "WaypointCommand", "main"]
+
+#: ``--resume`` (True) / ``--no-resume`` (False) / neither (None) for a ``bool | None`` field
+TriState = tyro.conf.DisallowNone[bool | None]
+#: ``-v`` / ``--verbose`` (no ``--no-verbose``)
+Verbose = tyro.conf.FlagCreatePairsOff[Annotated[bool, tyro.conf.arg(aliases=("-v",))]]
 
 
-def _parse_bool(text: str) -> bool:
-    low = text.lower()
-    if low in ("1", "true", "yes", "on"):
-        return True
-    if low in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
+@dataclasses.dataclass(frozen=True)
+class PolicyCommand(PolicyTrainConfig):
+    """Imitation training of the policy (the settings of `train_policy`)."""
+
+    resume: TriState = None  # from out/checkpoint.pt: required (--resume), never, or if present
+    verbose: Verbose = False  # info logging
 
 
-def _add_fields(p: argparse.ArgumentParser, cls: type) -> None:
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        hint = hints[f.name]
-        args = typing.get_args(hint)
-        optional = type(None) in args
-        base = next((a for a in args if a is not type(None)), hint) if args else hint
-        flag = "--" + f.name.replace("_", "-")
-        kw: dict = {"dest": f.name, "default": f.default}
-        if typing.get_origin(base) is tuple or base is tuple:
-            kw.update(nargs="+", type=str)
-        elif base is bool:
-            if f.name == "resume":  # three states: None (the default) resumes when it can
-                p.add_argument("--resume", dest="resume", action="store_true", default=None)
-                p.add_argument("--no-resume", dest="resume", action="store_false", default=None)
-                continue
-            if f.name == "progress":
-                p.add_argument("--no-progress", dest="progress", action="store_false")
-                continue
-            kw.update(type=_parse_bool)
-        elif optional:
-            conv = base
+@dataclasses.dataclass(frozen=True)
+class WaypointCommand(WaypointTrainConfig):
+    """Train the depth waypoint predictor (the settings of `train_waypoints`)."""
 
-            def _opt(text: str, conv=conv):
-                return None if text.lower() in ("none", "") else conv(text)
-
-            kw.update(type=_opt)
-        else:
-            kw.update(type=base)
-        p.add_argument(flag, **kw)
+    verbose: Verbose = False  # info logging
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vln-train", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    pol = sub.add_parser("policy", help="imitation training of the policy")
-    _add_fields(pol, PolicyTrainConfig)
-    wp = sub.add_parser("waypoints", help="train the depth waypoint predictor")
-    _add_fields(wp, WaypointTrainConfig)
-    for q in (pol, wp):
-        q.add_argument("-v", "--verbose", action="store_true", help="info logging")
-    return p
+def _settings(cmd: Any, cls: type) -> Any:
+    """The ``cls`` settings of the command ``cmd`` (its fields without the job options)."""
+    return cls(**{f.name: getattr(cmd, f.name) for f in dataclasses.fields(cls)})
+
+
+def _work(cmd: PolicyCommand | WaypointCommand) -> None:
+    logging.basicConfig(
+        level=logging.INFO if cmd.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    if isinstance(cmd, PolicyCommand):
+        from vln_policy.train import train_policy
+
+        print(f"wrote {train_policy(_settings(cmd, PolicyTrainConfig))}")
+    else:
+        from vln_policy.train import train_waypoints
+
+        path, metrics = train_waypoints(_settings(cmd, WaypointTrainConfig))
+        print(f"wrote {path}")
+        print(json.dumps(metrics, indent=2))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    """Command-line entry point; returns the exit status (module docstring)."""
+    return run_command(
+        "vln-train",
+        {"policy": PolicyCommand, "waypoints": WaypointCommand},
+        _work,
+        argv,
+        description="Train the lookahead policy (imitation) or the waypoint predictor.",
     )
-    values = vars(args).copy()
-    command = values.pop("command")
-    values.pop("verbose")
-    try:
-        if command == "policy":
-            from vln_policy.train import train_policy
-
-            cfg = PolicyTrainConfig(**values)
-            path = train_policy(cfg)
-            print(f"wrote {path}")
-        else:
-            from vln_policy.train import train_waypoints
-
-            cfg = WaypointTrainConfig(**values)
-            path, metrics = train_waypoints(cfg)
-            print(f"wrote {path}")
-            print(json.dumps(metrics, indent=2))
-    except (ValueError, FileNotFoundError, TypeError, KeyError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"vln-train: error: {msg}", file=sys.stderr)
-        return 2
-    return 0
 
 
 if __name__ == "__main__":

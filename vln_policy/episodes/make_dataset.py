@@ -11,7 +11,6 @@ writes ``<out>/<split>.json.gz``, ``<out>/<split>_gt.json.gz``, the house specs 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -19,7 +18,11 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal, TypeVar
 
+import tyro
+
+from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.provenance import git_revision, read_versions
 from hnr_taichi.world import World, generate_house
@@ -28,7 +31,9 @@ from vln_policy.episodes.r2r import write_episodes, write_ground_truth
 
 logger = logging.getLogger(__name__)
 
-SPLITS = ("train", "val_seen", "val_unseen")
+Split = Literal["train", "val_seen", "val_unseen"]
+SPLITS: tuple[Split, ...] = ("train", "val_seen", "val_unseen")
+C = TypeVar("C")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,59 +72,43 @@ class DatasetConfig:
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
 
 
-def _add_fields(parser: argparse.ArgumentParser, cls: type) -> None:
-    for f in dataclasses.fields(cls):
-        if f.name in ("stop_distance", "templates"):
-            continue
-        default = f.default
-        if isinstance(default, bool):
-            parser.add_argument(
-                "--" + f.name.replace("_", "-"),
-                action=argparse.BooleanOptionalAction,
-                default=default,
-                dest=f.name,
-            )
-            continue
-        parser.add_argument(
-            "--" + f.name.replace("_", "-"), type=type(default), default=default, dest=f.name
-        )
+@dataclasses.dataclass(frozen=True)
+class MakeEpisodesCommand(DatasetConfig, GeneratorConfig):
+    """The options of ``vln-make-episodes``: every `GeneratorConfig` and `DatasetConfig` field
+    (``--paths-per-house``, ``--n-rooms``, ...) and the job's own; checked by building both."""
+
+    out: Path = Path("data/episodes")  # output folder
+    splits: tuple[Split, ...] = SPLITS  # splits to generate (space-separated)
+    quiet: tyro.conf.FlagCreatePairsOff[bool] = False  # no progress output
+    workers: int = 1  # houses generated in parallel (processes)
+    house_cache: Path | None = None  # finished houses kept for a rerun (None: OUT/.houses_cache)
+
+    def __post_init__(self) -> None:
+        self.generator_config()
+        self.dataset_config()
+        if not self.splits or not set(self.splits) <= set(SPLITS):
+            raise ValueError(f"splits: expected one or more of {SPLITS}, got {self.splits!r}")
+        w = self.workers
+        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+            raise ValueError(f"workers: expected an int >= 1, got {w!r}")
+
+    def generator_config(self) -> GeneratorConfig:
+        return _fields_of(self, GeneratorConfig)
+
+    def dataset_config(self) -> DatasetConfig:
+        return _fields_of(self, DatasetConfig)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="make-episodes", description=__doc__.split("\n")[0])
-    p.add_argument("--out", type=Path, default=Path("data/episodes"), help="output folder")
-    p.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS))
-    p.add_argument("--templates", type=str, default=None, help="instruction template JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--workers", type=int, default=1, help="houses generated in parallel")
-    p.add_argument(
-        "--house-cache",
-        type=Path,
-        default=None,
-        help="folder that keeps each finished house's paths (default: OUT/.houses_cache); a "
-        "killed run started again with the same arguments resumes from the houses it had",
-    )
-    _add_fields(p, GeneratorConfig)
-    _add_fields(p, DatasetConfig)
-    return p
+def _fields_of(cmd: MakeEpisodesCommand, cls: type[C]) -> C:
+    return cls(**{f.name: getattr(cmd, f.name) for f in dataclasses.fields(cls)})
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Generate the requested splits; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO)
-    gfields = {f.name for f in dataclasses.fields(GeneratorConfig)}
-    dfields = {f.name for f in dataclasses.fields(DatasetConfig)}
-    kw = vars(args)
-    try:
-        gcfg = GeneratorConfig(**{k: kw[k] for k in gfields if k in kw})
-        dcfg = DatasetConfig(**{k: kw[k] for k in dfields})
-    except (TypeError, ValueError) as exc:
-        print(f"make-episodes: error: {exc}", file=sys.stderr)
-        return 2
-    out: Path = args.out
+def run(cmd: MakeEpisodesCommand, argv: Sequence[str] | None = None) -> None:
+    """Generate the splits of ``cmd`` (``argv``: the command line, for the manifests)."""
+    gcfg, dcfg = cmd.generator_config(), cmd.dataset_config()
+    out = Path(cmd.out)
     houses_dir = out / "houses"
-    for split in args.splits:
+    for split in cmd.splits:
         t0 = time.perf_counter()
         seeds = dcfg.house_seeds(split)
         worlds = []
@@ -131,22 +120,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             worlds.append(World.from_spec(spec, name=name))
 
         def progress(name: str, n: int, split: str = split) -> None:
-            if not args.quiet:
+            if not cmd.quiet:
                 print(f"[{split}] {name}: {n} paths", flush=True)
 
-        try:
-            result = generate_split(
-                worlds,
-                gcfg,
-                split,
-                seeds,
-                progress,
-                workers=args.workers,
-                cache_dir=(args.house_cache or out / ".houses_cache") / split,
-            )
-        except ValueError as exc:
-            print(f"make-episodes: error: {exc}", file=sys.stderr)
-            return 2
+        result = generate_split(
+            worlds,
+            gcfg,
+            split,
+            seeds,
+            progress,
+            workers=cmd.workers,
+            cache_dir=Path(cmd.house_cache or out / ".houses_cache") / split,
+        )
         for path in (
             write_episodes(out / f"{split}.json.gz", result.episodes),
             write_ground_truth(out / f"{split}_gt.json.gz", result.ground_truth),
@@ -170,7 +155,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             out / f"{split}_manifest.json", (json.dumps(manifest, indent=1) + "\n").encode()
         )
         print(f"[{split}] {json.dumps(stats)}")
-    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Generate the requested splits; returns the exit status (0 done, 2 a bad command line,
+    1 the job could not run)."""
+
+    def work(cmd: MakeEpisodesCommand) -> None:
+        logging.basicConfig(level=logging.WARNING if cmd.quiet else logging.INFO)
+        run(cmd, argv)
+
+    return run_command(
+        "vln-make-episodes",
+        MakeEpisodesCommand,
+        work,
+        argv,
+        description="Generate the synthetic episode splits to R2R-CE files.",
+    )
 
 
 if __name__ == "__main__":
