@@ -2,7 +2,7 @@
 
 - `InstructionEncoder`: CLIP per-token text features ``[batch, n_tokens, text_dim]`` -> linear
   projection + learned token positions + a small transformer (padding masked) -> word states.
-- `PanoramaEncoder`: a set of view features ``[n, n_views, view_dim]`` with their view angles
+- `NodeEncoder`: a set of view features ``[n, n_views, view_dim]`` with their view angles
   (2-layer transformer with ``[sin, cos]`` view-angle embeddings) -> one node feature
   ``[n, hidden]`` (masked mean of the encoded views). One encoder serves every node kind and
   every candidate representation (12 observed views of a visited node, 12 predicted or real
@@ -60,7 +60,7 @@ __all__ = [
     "graph_sample_from_map",
     "relative_position_features",
     "InstructionEncoder",
-    "PanoramaEncoder",
+    "NodeEncoder",
     "GASA",
     "CrossModalLayer",
     "CrossModalGraphEncoder",
@@ -381,7 +381,7 @@ class InstructionEncoder(nn.Module):
         return x
 
 
-class PanoramaEncoder(nn.Module):
+class NodeEncoder(nn.Module):
     """View features with view angles -> one node feature ``[n, hidden]``.
 
     Each view token is ``LN(W_v view + W_a [sin, cos](angle))``, then ``panorama_layers``
@@ -622,7 +622,7 @@ class PolicyModel(nn.Module):
         self.config = config
         h = config.hidden_size
         self.instruction_encoder = InstructionEncoder(config)
-        self.panorama_encoder = PanoramaEncoder(config)
+        self.panorama_encoder = NodeEncoder(config)
         self.feature_proj = nn.Linear(h, h)
         self.position_proj = nn.Linear(3, h)
         self.type_embedding = nn.Embedding(_N_TYPES, h)
@@ -660,7 +660,7 @@ class PolicyModel(nn.Module):
     def encode_views(
         self, views: torch.Tensor, view_mask: torch.Tensor, view_angles: torch.Tensor
     ) -> torch.Tensor:
-        """`PanoramaEncoder`: ``[n, n_views, view_dim]`` -> node features ``[n, hidden]``."""
+        """`NodeEncoder`: ``[n, n_views, view_dim]`` -> node features ``[n, hidden]``."""
         return self.panorama_encoder(views, view_mask, view_angles)
 
     def forward(

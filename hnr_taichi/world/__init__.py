@@ -9,7 +9,7 @@ Quick start::
 """
 
 from hnr_taichi.assets import assets_dir
-from hnr_taichi.world.agent import Action, Agent, AgentState, StepResult
+from hnr_taichi.world.body import Action, Agent, AgentState, StepResult
 from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
 from hnr_taichi.world.houses import (
     Door,
@@ -25,7 +25,7 @@ from hnr_taichi.world.houses import (
 )
 from hnr_taichi.world.mesh import MeshData, load_mesh, mesh_data_from_trimesh
 from hnr_taichi.world.navigation import OccupancyGrid, estimate_floor_height
-from hnr_taichi.world.render import Renderer, RenderResult
+from hnr_taichi.world.raycast import Renderer, RenderResult
 from hnr_taichi.world.up_axis import (
     UP_AXES,
     UpAxisChoice,

@@ -21,7 +21,7 @@ from hnr_taichi.world.houses import (
 )
 from hnr_taichi.world.mesh import MeshData, load_mesh, mesh_data_from_trimesh
 from hnr_taichi.world.navigation import AGENT_HEIGHT, AGENT_RADIUS, CELL_SIZE, OccupancyGrid
-from hnr_taichi.world.render import Renderer, RenderResult
+from hnr_taichi.world.raycast import Renderer, RenderResult
 from hnr_taichi.world.up_axis import (
     MIN_FLOOR_AREA,
     detect_up_axis,

@@ -1,4 +1,4 @@
-"""RGB-D rendering with open3d RaycastingScene (hnr_taichi.world.render / World)."""
+"""RGB-D rendering with open3d RaycastingScene (hnr_taichi.world.raycast / World)."""
 
 import math
 
