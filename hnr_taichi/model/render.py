@@ -159,16 +159,28 @@ def _chunks(n: int, size: int) -> list[tuple[int, int]]:
     return [(i, min(n, i + size)) for i in range(0, n, size)] or [(0, 0)]
 
 
-def _encode_neighbors(
+def _first_layer(
     cloud: PreparedCloud,
     encoder: NeighborEncoder,
+    layer: torch.nn.Linear,
+    tables,
     positions: torch.Tensor,
     headings: torch.Tensor,
     idx: torch.Tensor,
+    bf16: bool,
+    timer: StageTimer | None,
 ) -> torch.Tensor:
-    """``g_k (+) q_k`` ``[n, K, D]`` for samples at ``positions [n, 3]`` (headings ``[n]``)."""
-    feats, valid = gather_neighbors(cloud.features, idx)
-    return encoder(feats, _relative(cloud, positions, headings, idx), valid)
+    """The pre-activation of an MLP's first layer ``layer`` (over the K encoded neighbours) for
+    one chunk of samples, ``[n, width]``: from the fused ``tables`` of the cloud, or, when
+    ``tables`` is None, through the explicit ``g_k (+) q_k`` encoding (same values)."""
+    with stage(timer, "gather"):
+        rel = _relative(cloud, positions, headings, idx)
+    with stage(timer, "mlp"), _autocast(cloud.positions.device, bf16):
+        if tables is not None:
+            return fused_input_layer(tables, layer, idx, rel)
+        feats, valid = gather_neighbors(cloud.features, idx)
+        enc = encoder(feats, rel, valid)
+        return layer(enc.reshape(idx.shape[0], layer.in_features))
 
 
 def _relative(
@@ -336,16 +348,9 @@ def _feature_values(
     latents, sigmas = [], []
     for lo, hi in _chunks(samples.t.shape[0], cfg.mlp_chunk):
         pos, head, nb_idx = samples.positions[lo:hi], headings[lo:hi], idx[lo:hi]
-        if tables is not None:
-            with stage(timer, "gather"):
-                rel = _relative(cloud, pos, head, nb_idx)
-            with stage(timer, "mlp"), _autocast(device, bf16):
-                r, s = mlp.head(fused_input_layer(tables, mlp.input, nb_idx, rel))
-        else:
-            with stage(timer, "gather"), _autocast(device, bf16):
-                x = _encode_neighbors(cloud, encoder, pos, head, nb_idx)
-            with stage(timer, "mlp"), _autocast(device, bf16):
-                r, s = mlp(x)
+        pre = _first_layer(cloud, encoder, mlp.input, tables, pos, head, nb_idx, bf16, timer)
+        with stage(timer, "mlp"), _autocast(device, bf16):
+            r, s = mlp.head(pre)
         latents.append(r)
         sigmas.append(s)
     latent = latents[0] if len(latents) == 1 else torch.cat(latents)
@@ -600,15 +605,7 @@ def render_rgbd_rays(
     colours, sigmas = [], []
     for lo, hi in _chunks(n, cfg.mlp_chunk):
         pos, head, idx = samples.positions[lo:hi], headings[lo:hi], nb.idx[lo:hi]
-        with stage(timer, "gather"):
-            rel = _relative(cloud, pos, head, idx)
-        with stage(timer, "mlp"), _autocast(device, bf16):
-            if tables is not None:
-                pre = fused_input_layer(tables, mlp.feature_input, idx, rel)
-            else:
-                feats, valid = gather_neighbors(cloud.features, idx)
-                enc = encoder(feats, rel, valid)
-                pre = mlp.feature_input(enc.reshape(hi - lo, mlp.k * cloud.features.shape[1]))
+        pre = _first_layer(cloud, encoder, mlp.feature_input, tables, pos, head, idx, bf16, timer)
         with stage(timer, "knn"):
             rgb_in = _rgb_inputs(rgb, pos, head, cfg)
         with stage(timer, "mlp"), _autocast(device, bf16):
