@@ -126,6 +126,7 @@ def controller_action(
     turn_angle: float = math.radians(15.0),
     tolerance: float = 0.2,
     cache: dict[str, Any] | None = None,
+    memo: dict[str, Any] | None = None,
 ) -> Action | None:
     """One low-level action toward ``target`` along the world's shortest path.
 
@@ -135,6 +136,9 @@ def controller_action(
 
     ``cache``: a dict kept across the actions toward one target; it holds the target's
     shortest-path tree (one Dijkstra per target instead of one per action).
+    ``memo`` (without ``cache``): a dict kept across the actions toward one target; it holds
+    the last position's shortest path, reused while the position does not change (turns), so
+    the actions are those of one Dijkstra per action, with one per position.
 
     Raises:
         ValueError: the target is not reachable from ``position``.
@@ -148,7 +152,15 @@ def controller_action(
         tree = cache.get("tree")
         if tree is None:
             tree = cache["tree"] = world.occupancy.path_tree(t)
-    path = world.shortest_path(p, t, tree)
+        path = world.shortest_path(p, t, tree)
+    elif memo is not None:
+        # a turn leaves the position as it was: its path is the previous action's, exactly
+        key = (p.tobytes(), t.tobytes())
+        if memo.get("key") != key:
+            memo["key"], memo["path"] = key, world.shortest_path(p, t)
+        path = memo["path"]
+    else:
+        path = world.shortest_path(p, t)
     wp = t
     for q in path[1:]:
         if float(np.linalg.norm(q[:2] - p[:2])) > 1e-3:
@@ -186,12 +198,13 @@ def _drive(
     recovery: list[Action] = []
     failures = 0
     cache: dict[str, Any] | None = {} if reuse_tree else None
+    memo: dict[str, Any] = {}
     while len(taken) < max_actions:
         p, h = pose()
         if recovery:
             a = recovery.pop(0)
         else:
-            a = controller_action(world, p, h, target, turn_angle, tolerance, cache)
+            a = controller_action(world, p, h, target, turn_angle, tolerance, cache, memo)
         if a is None:
             return taken
         taken.append(a)
