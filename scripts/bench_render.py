@@ -7,13 +7,13 @@ machine the wall-clock figure includes time spent waiting for a core.
     python scripts/bench_render.py --repeats 30 --out outputs/bench_render.json
 """
 
-from __future__ import annotations
-
-import argparse
+# No ``from __future__ import annotations``: the settings' annotations stay resolvable when this
+# file runs as a module that sys.modules does not hold (as tests/test_load.py runs stress.py).
 import json
 import os
 import platform
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,7 @@ import open3d as o3d
 import trimesh
 
 from hnr_taichi import geometry
+from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.world import World
 
@@ -51,27 +52,42 @@ def _row(base: dict, op: str, runs: list[tuple[np.ndarray, np.ndarray]]) -> dict
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--rooms", type=int, default=6)
-    ap.add_argument("--resolution", type=int, default=224)
-    ap.add_argument("--repeats", type=int, default=30)
-    ap.add_argument("--positions", type=int, default=5, help="agent positions to average over")
-    ap.add_argument("--out", type=Path, default=Path("outputs/bench_render.json"))
-    args = ap.parse_args(argv)
+@dataclass(frozen=True)
+class BenchRender:
+    """A 12-view RGB-D panorama of a generated house (one batched raycast call): wall-clock and
+    process CPU milliseconds per call, averaged over agent positions; JSON rows, one per
+    configuration."""
 
+    seed: int = 1  # house seed (and of the agent positions)
+    rooms: int = 6  # rooms of the house (2-8)
+    resolution: int = 224  # side of each of the 12 views, pixels
+    repeats: int = 30  # timed calls per row, spread over the positions
+    positions: int = 5  # agent positions to average over
+    out: Path = Path("outputs/bench_render.json")  # JSON lines, one row each (written atomically)
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("resolution", 1), ("repeats", 1), ("positions", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+                raise ValueError(f"--{name}: expected an int >= {minimum}, got {v!r}")
+        r = self.rooms
+        if isinstance(r, bool) or not isinstance(r, int) or not 2 <= r <= 8:
+            raise ValueError(f"--rooms: expected an int from 2 to 8, got {self.rooms!r}")
+
+
+def run(cfg: BenchRender) -> int:
+    """Time the renders of ``cfg``, write and print the rows; returns 0."""
     t0 = time.perf_counter()
-    world = World.from_seed(args.seed, args.rooms)
+    world = World.from_seed(cfg.seed, cfg.rooms)
     build_s = time.perf_counter() - t0
-    rng = np.random.default_rng(args.seed)
-    points = world.sample_navigable_point(rng, args.positions)
-    res = args.resolution
+    rng = np.random.default_rng(cfg.seed)
+    points = world.sample_navigable_point(rng, cfg.positions)
+    res = cfg.resolution
     world.render_panorama(points[0], 0.0, res)  # warm-up (ray-direction cache, BVH touch)
     poses = [geometry.panorama_poses(p, 0.0).numpy() for p in points]
     base = {
-        "house_seed": args.seed,
-        "rooms": args.rooms,
+        "house_seed": cfg.seed,
+        "rooms": cfg.rooms,
         "n_faces": world.mesh.n_faces,
         "n_views": 12,
         "resolution": res,
@@ -86,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         "world_build_s": round(build_s, 3),
     }
     rows = []
-    reps = max(1, args.repeats // args.positions)
+    reps = max(1, cfg.repeats // cfg.positions)
     for name, ids in (("render_panorama", True), ("render_panorama_no_ids", False)):
         runs = [
             _time(lambda p=p, ids=ids: world.renderer.render(p, res, res, ids=ids), reps)
@@ -103,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
             base, "cast_rays_only", [_time(lambda r=r: world.renderer._cast(r), reps) for r in rays]
         )
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(args.out, ("\n".join(json.dumps(r) for r in rows) + "\n").encode())
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(cfg.out, ("\n".join(json.dumps(r) for r in rows) + "\n").encode())
     for r in rows:
         print(
             f"{r['op']:<24} median {r['median_ms']:7.2f} ms  (min {r['min_ms']:.2f}, "
@@ -113,9 +129,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(
         f"{base['n_rays']} rays, {base['n_faces']} faces, load avg {base['load_avg_1min']}; "
-        f"rows written to {args.out}"
+        f"rows written to {cfg.out}"
     )
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Options from :class:`BenchRender`; returns the exit status (0; 2 for a bad value)."""
+    return run_command("bench_render.py", BenchRender, run, argv)
 
 
 if __name__ == "__main__":

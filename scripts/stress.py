@@ -20,17 +20,17 @@ Writes ``--out`` (default outputs/stress.json) atomically and prints one line pe
     python scripts/stress.py --targets composite --max-mb 2000 --out outputs/stress_small.json
 """
 
-from __future__ import annotations
-
-import argparse
+# No ``from __future__ import annotations``: tests/test_load.py runs this file as a module that
+# sys.modules does not hold, where dataclasses and tyro cannot resolve string annotations.
 import gc
 import os
 import platform
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -65,7 +65,7 @@ class PeakRSS:
             self.peak = max(self.peak, rss_bytes())
             self._stop.wait(self.interval)
 
-    def __enter__(self) -> PeakRSS:
+    def __enter__(self) -> "PeakRSS":
         self.peak = rss_bytes()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -193,46 +193,66 @@ def stress_target(
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--targets", nargs="+", choices=TARGETS, default=list(TARGETS))
-    ap.add_argument("--start", type=int, default=256, help="first batch")
-    ap.add_argument("--max-batch", type=int, default=2**30, help="largest batch tried")
-    ap.add_argument(
-        "--memory-fraction", type=float, default=0.5, help="stop before this share of RAM"
-    )
-    ap.add_argument("--max-mb", type=float, default=None, help="absolute RSS limit, MiB")
-    ap.add_argument("--max-seconds", type=float, default=60.0, help="stop after a slower call")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("outputs/stress.json"))
-    args = ap.parse_args(argv)
-    if not 0.0 < args.memory_fraction <= 0.9:
-        ap.error(f"--memory-fraction: expected a value in (0, 0.9], got {args.memory_fraction}")
-    if args.start < 1 or args.max_batch < args.start:
-        ap.error(f"--start / --max-batch: expected 1 <= start <= max_batch, got {args.start}")
+Target = Literal["radius_knn", "sample_rays", "composite", "hnr_render"]
 
+
+@dataclass(frozen=True)
+class StressConfig:
+    """The largest batch of each kernel and of the HNR renderer this machine's memory allows:
+    the batch doubles until the next one's predicted peak resident memory would pass the limit,
+    a call fails, a call is too slow or --max-batch is reached."""
+
+    targets: tuple[Target, ...] = TARGETS  # what to load, in this order
+    start: int = 256  # first batch
+    max_batch: int = 2**30  # largest batch tried
+    memory_fraction: float = 0.5  # stop before this share of the machine's RAM
+    max_mb: float | None = None  # absolute resident-memory limit, MiB (None: no other limit)
+    max_seconds: float = 60.0  # stop after a call slower than this
+    threads: int = 0  # torch threads (0: torch's default)
+    seed: int = 0  # seed of the clouds, queries and the model
+    out: Path = Path("outputs/stress.json")  # the JSON report (written atomically)
+
+    def __post_init__(self) -> None:
+        bad = [t for t in self.targets if t not in TARGETS]
+        if bad or not self.targets:
+            raise ValueError(f"--targets: expected names from {TARGETS}, got {list(self.targets)}")
+        if not 0.0 < self.memory_fraction <= 0.9:
+            raise ValueError(
+                f"--memory-fraction: expected a value in (0, 0.9], got {self.memory_fraction}"
+            )
+        if self.start < 1 or self.max_batch < self.start:
+            raise ValueError(
+                f"--start / --max-batch: expected 1 <= start <= max_batch, got {self.start}"
+            )
+        if self.max_mb is not None and not self.max_mb > 0:
+            raise ValueError(f"--max-mb: expected MiB > 0, got {self.max_mb}")
+        if self.threads < 0:
+            raise ValueError(f"--threads: expected an int >= 0, got {self.threads}")
+
+
+def run(cfg: StressConfig) -> int:
+    """Load every target of ``cfg``, write the report; returns 0."""
     import hnr_taichi
     from hnr_taichi.files import atomic_write_json
     from hnr_taichi.provenance import read_versions
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     hnr_taichi.init("cpu")
     total = total_ram_bytes()
-    limit = args.memory_fraction * total
-    if args.max_mb is not None:
-        limit = min(limit, args.max_mb * 2**20)
+    limit = cfg.memory_fraction * total
+    if cfg.max_mb is not None:
+        limit = min(limit, cfg.max_mb * 2**20)
     results = []
-    for name in args.targets:
+    for name in cfg.targets:
         results.append(
             stress_target(
                 name,
-                start=args.start,
-                max_batch=args.max_batch,
+                start=cfg.start,
+                max_batch=cfg.max_batch,
                 limit_bytes=int(limit),
-                max_seconds=args.max_seconds,
-                seed=args.seed,
+                max_seconds=cfg.max_seconds,
+                seed=cfg.seed,
             )
         )
         last = results[-1]
@@ -245,13 +265,20 @@ def main(argv: list[str] | None = None) -> int:
             "torch_threads": torch.get_num_threads(),
         },
         "limit_mb": round(limit / 2**20, 1),
-        "memory_fraction": args.memory_fraction,
+        "memory_fraction": cfg.memory_fraction,
         "versions": read_versions(),
         "targets": results,
     }
-    atomic_write_json(args.out, report, indent=1)
-    print(f"wrote {args.out}")
+    atomic_write_json(cfg.out, report, indent=1)
+    print(f"wrote {cfg.out}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Options from :class:`StressConfig`; returns the exit status (0; 2 for a bad value)."""
+    from hnr_taichi.cli import run_command
+
+    return run_command("stress.py", StressConfig, run, argv)
 
 
 if __name__ == "__main__":

@@ -251,11 +251,17 @@ def test_train_resume_is_exact(tmp_path):
 
 
 def test_cli_help(capsys):
-    with pytest.raises(SystemExit) as info:
-        main(["train", "--help"])
-    assert info.value.code == 0
+    assert main(["train", "--help"]) == 0
     out = capsys.readouterr().out
     assert "--max-minutes" in out and "--resume" in out
+
+
+def test_cli_bad_value_is_one_line_and_status_2(capsys):
+    assert main(["export", "--checkpoint", "/nonexistent/checkpoint.pt"]) == 1
+    assert capsys.readouterr().err.startswith("hnr-train-clip: error:")
+    assert main(["train", "--steps", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hnr-train-clip: error:") and "steps" in err and "\n" not in err
 
 
 def test_prompts_take_the_right_article():

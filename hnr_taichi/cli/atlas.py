@@ -29,12 +29,14 @@ from typing import Any
 
 from hnr_taichi.atlas import (
     AtlasConfig,
+    AtlasEntryError,
     AtlasHouse,
     HouseBuildResult,
     build_atlas,
     clip_provenance,
     parse_seeds,
 )
+from hnr_taichi.cli import CommandLineError, run_command
 from hnr_taichi.files import atomic_write_json
 from hnr_taichi.provenance import git_revision, read_versions
 
@@ -92,15 +94,6 @@ class AtlasCommand(AtlasConfig):
         return out + [
             AtlasHouse(path=p, up="auto" if p.endswith(".json") else self.up) for p in self.houses
         ]
-
-
-@dataclass(frozen=True)
-class _ParsedCommand(AtlasCommand):
-    """What tyro fills in; validated by building an :class:`AtlasCommand` from it, outside
-    tyro, so that a bad value is one line naming the argument rather than a box."""
-
-    def __post_init__(self) -> None:
-        pass
 
 
 def _summary(cmd: AtlasCommand, results: list[HouseBuildResult], wall: float) -> dict[str, Any]:
@@ -187,31 +180,31 @@ def run(cmd: AtlasCommand) -> dict[str, Any]:
     return summary
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point (options generated from :class:`AtlasCommand`); returns the exit
-    status: 0 on success, 2 with one line on stderr on failure."""
-    import tyro
-
-    args = list(sys.argv[1:] if argv is None else argv)
-    try:
-        parsed = tyro.cli(_ParsedCommand, args=args, description=__doc__)
-    except SystemExit as exc:  # --help, or an option tyro could not parse (it printed why)
-        return exc.code if isinstance(exc.code, int) else 2
-    try:
-        cmd = AtlasCommand(**{f.name: getattr(parsed, f.name) for f in dataclasses.fields(parsed)})
-    except (ValueError, TypeError) as exc:
-        print(f"hnr-atlas: error: {exc}", file=sys.stderr)
-        return 2
+def _work(cmd: AtlasCommand) -> dict[str, Any]:
+    """`main`'s work: build, print the summary as JSON; returns it."""
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
     )
     try:
         summary = run(cmd)
-    except (ValueError, TypeError, FileNotFoundError, RuntimeError, OSError) as exc:
-        print(f"hnr-atlas: error: {exc}", file=sys.stderr)
-        return 2
+    except AtlasEntryError as exc:
+        if exc.reason != "stale" or cmd.on_stale != "refuse":
+            raise
+        # --on-stale refuse turned a stale entry into a refusal of this command line: status 2
+        raise CommandLineError(str(exc)) from exc
+    except FileNotFoundError:
+        raise
+    except (RuntimeError, OSError) as exc:  # a worker that failed, a folder it cannot write
+        raise ValueError(str(exc)) from exc
     print(json.dumps(summary, indent=1))
-    return 0
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point (options generated from :class:`AtlasCommand`); returns the exit
+    status: 0; 2 with one line for a bad value (or a stale entry under ``--on-stale refuse``);
+    1 with one line for a build that could not run (a missing house file, ...)."""
+    return run_command("hnr-atlas", AtlasCommand, _work, argv, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -1,16 +1,53 @@
-"""What the three benchmarks share (private): timing, agreement of neighbour sets, the peer
-libraries' k-within-radius queries and text output."""
+"""What the three benchmarks share (private): their common options, timing, agreement of
+neighbour sets, the peer libraries' k-within-radius queries and text output."""
 
 from __future__ import annotations
 
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..files import atomic_write_bytes
+
+
+def check_int(flag: str, value: object, minimum: int) -> None:
+    """Refuse ``value`` unless it is an int >= ``minimum`` (``flag`` names the option)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{flag}: expected an int >= {minimum}, got {value!r}")
+
+
+def comma_list(flag: str, text: str, allowed: tuple[str, ...]) -> list[str]:
+    """The non-empty items of the comma list ``text``; each must be one of ``allowed``."""
+    items = [t for t in str(text).split(",") if t]
+    bad = [t for t in items if t not in allowed]
+    if bad or not items:
+        raise ValueError(f"{flag}: expected a comma list of {allowed}, got {bad or items}")
+    return items
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """The options every benchmark takes (``hnr-bench kernels | model | decision``)."""
+
+    threads: int = 2  # CPU threads for torch, Taichi and the peer libraries alike
+    repeats: int | None = None  # timed repeats per row (None: the benchmark's own default)
+    out: Path = Path("outputs/bench.json")  # JSON file the results go to (written atomically)
+
+    def __post_init__(self) -> None:
+        check_int("--threads", self.threads, 1)
+        if self.repeats is not None:
+            check_int("--repeats", self.repeats, 1)
+
+
+@dataclass(frozen=True)
+class ReportOptions(BenchOptions):
+    """:class:`BenchOptions` and a markdown report (``hnr-bench kernels`` and ``model``)."""
+
+    markdown: Path | None = None  # also write the results as markdown here (e.g. BENCHMARKS.md)
 
 
 def time_call(fn: Callable[[], object], repeats: int) -> dict[str, float]:

@@ -22,12 +22,13 @@ one run. JSON rows are written atomically.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import statistics
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +36,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..files import atomic_write_json
+from hnr_taichi.cli import run_command
 
-__all__ = ["main"]
+from ..files import atomic_write_json
+from .bench_common import BenchOptions
+
+__all__ = ["DecisionBench", "main", "run"]
 
 
 def _parse_caps(text: str) -> list[int | None]:
@@ -137,54 +141,59 @@ def _decision(model, waypoints, state, depth_resolution: int, timer) -> dict[str
     return {"views": out.views.float(), "depth": out.depth.float(), "waypoints": found}
 
 
-def main(argv: list[str] | None = None) -> int:
-    args_in = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="hnr-bench decision", description=__doc__.split("\n")[0])
-    parser.add_argument(
-        "--checkpoint", type=Path, default=None, help="HNR checkpoint (default: shipped)"
-    )
-    parser.add_argument("--clip", default="synthetic", help="CLIP weights (load_clip spec)")
-    parser.add_argument(
-        "--waypoints",
-        type=Path,
-        default=None,
-        help="waypoint predictor checkpoint (default: the shipped assets/policy/waypoints.pt)",
-    )
-    parser.add_argument("--house-seed", type=int, default=5000, help="held-out house seed")
-    parser.add_argument("--n-rooms", type=int, default=4)
-    parser.add_argument("--observed", type=int, default=5, help="panoramas observed so far")
-    parser.add_argument("--candidates", type=int, default=4, help="candidates per decision")
-    parser.add_argument("--depth-resolution", type=int, default=12, help="RGB-D side per view")
-    parser.add_argument(
-        "--caps", default="none,16,8", help="comma list: none or the first samples kept per ray"
-    )
-    parser.add_argument(
-        "--densest",
-        default="16,8",
-        help="comma list (or ''): the densest samples kept per ray (density-proxy ranking)",
-    )
-    parser.add_argument("--dtypes", default="fp32,bf16", help="comma list: fp32, bf16")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("outputs/bench_decision.json"))
-    try:
-        args = parser.parse_args(args_in)
-        caps = [("first", c) for c in _parse_caps(args.caps)]
-        if args.densest.strip():
-            caps += [("densest", c) for c in _parse_caps(args.densest) if c is not None]
-        dtypes = [d for d in args.dtypes.split(",") if d]
+@dataclass(frozen=True)
+class DecisionBench(BenchOptions):
+    """Seconds per HNR-lookahead decision on a real episode state (a held-out house, panoramas
+    walked along a shortest path, CLIP-encoded and lifted as the agent does), per sample
+    selection and dtype, with the per-stage breakdown. --caps C keeps the first C kept samples
+    of each ray and --densest C the C densest (the authors' density proxy); the rows report the
+    cosine of the predicted views and the depth difference to the exact fp32 render."""
+
+    out: Path = Path("outputs/bench_decision.json")  # the JSON report (written atomically)
+    repeats: int = 5  # timed decisions per row
+    checkpoint: Path | None = None  # HNR checkpoint (None: the shipped assets/hnr/hnr_small.pt)
+    clip: str = "synthetic"  # CLIP weights (a load_clip spec: synthetic, random or a file)
+    waypoints: Path | None = None  # waypoint predictor (None: assets/policy/waypoints.pt)
+    house_seed: int = 5000  # held-out house seed
+    n_rooms: int = 4  # rooms of that house
+    observed: int = 5  # panoramas observed so far
+    candidates: int = 4  # candidates per decision
+    depth_resolution: int = 12  # RGB-D branch's depth side per view
+    caps: str = "none,16,8"  # comma list: none or the first samples kept per ray
+    densest: str = "16,8"  # comma list (or ''): the densest samples kept per ray
+    dtypes: str = "fp32,bf16"  # comma list: fp32, bf16
+    seed: int = 0  # seed of the path and the candidates
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _ = self.selections  # reading it checks --caps and --densest
+        dtypes = self.dtype_names
         bad = [d for d in dtypes if d not in ("fp32", "bf16")]
         if bad or not dtypes:
-            raise ValueError(f"--dtypes: expected a comma list of fp32, bf16, got {args.dtypes!r}")
-        for name in ("threads", "repeats", "observed", "candidates", "depth_resolution"):
-            if getattr(args, name) < 1:
+            raise ValueError(f"--dtypes: expected a comma list of fp32, bf16, got {self.dtypes!r}")
+        for name in ("observed", "candidates", "depth_resolution"):
+            if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')}: expected an int >= 1")
-    except ValueError as exc:
-        print(f"hnr-bench decision: {exc}", file=sys.stderr)
-        return 2
 
-    torch.set_num_threads(args.threads)
+    @property
+    def selections(self) -> list[tuple[str, int | None]]:
+        """``(rule, cap)`` per row group: ``("first", None)`` is the exact render."""
+        caps: list[tuple[str, int | None]] = [("first", c) for c in _parse_caps(self.caps)]
+        if self.densest.strip():
+            caps += [("densest", c) for c in _parse_caps(self.densest) if c is not None]
+        return caps
+
+    @property
+    def dtype_names(self) -> list[str]:
+        """The precisions to run."""
+        return [d for d in self.dtypes.split(",") if d]
+
+
+def run(cfg: DecisionBench, argv: Sequence[str] = ()) -> int:
+    """Run the decision benchmark of ``cfg``; ``argv`` (the options as typed) goes into the
+    report. Returns 0."""
+    caps, dtypes = cfg.selections, cfg.dtype_names
+    torch.set_num_threads(cfg.threads)
     os.environ.setdefault("HNR_TAICHI_ARCH", "cpu")
     import hnr_taichi as ht
     from hnr_taichi.clip import bf16_supported
@@ -194,21 +203,20 @@ def main(argv: list[str] | None = None) -> int:
     ht.init("cpu")
     from hnr_taichi.world import assets_dir
 
-    ckpt = args.checkpoint or assets_dir() / "hnr" / "hnr_small.pt"
-    wp_path = args.waypoints or assets_dir() / "policy" / "waypoints.pt"
+    ckpt = cfg.checkpoint or assets_dir() / "hnr" / "hnr_small.pt"
+    wp_path = cfg.waypoints or assets_dir() / "policy" / "waypoints.pt"
     try:
         from vln_policy.waypoints import load_waypoint_predictor
 
         waypoints = load_waypoint_predictor(wp_path)
         t0 = time.perf_counter()
         state = episode_state(
-            args.house_seed, args.n_rooms, args.observed, args.candidates, args.clip, args.seed
+            cfg.house_seed, cfg.n_rooms, cfg.observed, cfg.candidates, cfg.clip, cfg.seed
         )
         setup_s = time.perf_counter() - t0
         base = HNR.load(ckpt).eval()
-    except (OSError, ValueError, RuntimeError) as exc:
-        print(f"hnr-bench decision: {exc}", file=sys.stderr)
-        return 1
+    except (OSError, RuntimeError) as exc:  # a file it cannot read, a house without a path
+        raise ValueError(str(exc)) from exc
     if "bf16" in dtypes and not bf16_supported("cpu"):
         print("hnr-bench decision: this CPU has no bf16 matrix units; bf16 rows skipped")
         dtypes = [d for d in dtypes if d != "bf16"] or ["fp32"]
@@ -222,18 +230,18 @@ def main(argv: list[str] | None = None) -> int:
         return m
 
     reference = _decision(
-        model_for("first", None, "fp32"), waypoints, state, args.depth_resolution, None
+        model_for("first", None, "fp32"), waypoints, state, cfg.depth_resolution, None
     )
     rows = []
     for rule, cap in caps:
         for dtype in dtypes:
             model = model_for(rule, cap, dtype)
-            _decision(model, waypoints, state, args.depth_resolution, None)  # warm-up / compile
+            _decision(model, waypoints, state, cfg.depth_resolution, None)  # warm-up / compile
             totals, timers = [], []
-            for _ in range(args.repeats):
+            for _ in range(cfg.repeats):
                 timer = StageTimer()
                 t0 = time.perf_counter()
-                out = _decision(model, waypoints, state, args.depth_resolution, timer)
+                out = _decision(model, waypoints, state, cfg.depth_resolution, timer)
                 totals.append(time.perf_counter() - t0)
                 timers.append(dict(timer.seconds))
             stages = sorted({k for t in timers for k in t})
@@ -266,23 +274,29 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "decision",
         "checkpoint": str(ckpt),
         "clip": state["clip_source"],
-        "house_seed": args.house_seed,
-        "n_rooms": args.n_rooms,
-        "observed_panoramas": args.observed,
-        "candidates": args.candidates,
-        "predicted_views": args.candidates * base.cfg.n_pano_views,
-        "depth_resolution": args.depth_resolution,
+        "house_seed": cfg.house_seed,
+        "n_rooms": cfg.n_rooms,
+        "observed_panoramas": cfg.observed,
+        "candidates": cfg.candidates,
+        "predicted_views": cfg.candidates * base.cfg.n_pano_views,
+        "depth_resolution": cfg.depth_resolution,
         "n_features": state["n_features"],
         "n_rgb_points": state["n_rgb_points"],
-        "threads": args.threads,
-        "repeats": args.repeats,
+        "threads": cfg.threads,
+        "repeats": cfg.repeats,
         "setup_s": setup_s,
         "rows": rows,
-        "argv": ["hnr-bench", "--decision", *args_in],
+        "argv": ["hnr-bench", "--decision", *argv],
     }
     from ..provenance import machine_versions
 
     report["versions"] = machine_versions()
-    atomic_write_json(args.out, report, indent=1)
-    print(f"wrote {args.out}")
+    atomic_write_json(cfg.out, report, indent=1)
+    print(f"wrote {cfg.out}")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``hnr-bench decision``: options from :class:`DecisionBench`; returns the exit status."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    return run_command("hnr-bench decision", DecisionBench, lambda cfg: run(cfg, args), args)

@@ -7,21 +7,26 @@ thread count is fixed (default 2) for Taichi, torch, scipy and open3d alike.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
+import tyro
 
+from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_json
 from hnr_taichi.provenance import machine_versions
 
 from .bench_common import (
+    ReportOptions,
     agree,
     ckdtree_query,
     sklearn_neighbors,
@@ -571,50 +576,58 @@ def bench_compile(b: Bench) -> None:
             )
 
 
-def main(argv: list[str] | None = None) -> int:
-    args_in = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="hnr-bench kernels", description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--quick", action="store_true", help="small sizes, few repeats (about a minute)"
-    )
-    parser.add_argument(
-        "--out", type=Path, default=Path("outputs/bench_kernels.json"), help="JSON rows"
-    )
-    parser.add_argument("--threads", type=int, default=2, help="CPU threads for every method")
-    parser.add_argument("--repeats", type=int, default=None, help="timed repeats per row")
-    parser.add_argument(
-        "--markdown",
-        type=Path,
-        default=None,
-        help="also write the results as a markdown report (e.g. BENCHMARKS.md)",
-    )
-    parser.add_argument(
-        "--only",
-        choices=["knn", "composite", "sparse", "compile"],
-        action="append",
-        help="run only these parts (repeatable)",
-    )
-    args = parser.parse_args(args_in)
-    if args.threads < 1:
-        parser.error(f"--threads: expected an int >= 1, got {args.threads}")
+Part = Literal["knn", "composite", "sparse", "compile"]
+PARTS: tuple[Part, ...] = ("knn", "composite", "sparse", "compile")
+#: ``--only knn --only composite``: one part per ``--only`` (tyro would take ``--only knn sparse``)
+Parts = Annotated[tuple[Part, ...], tyro.conf.UseAppendAction]
+
+
+@dataclass(frozen=True)
+class KernelBench(ReportOptions):
+    """The ops against peers on HNR-shaped workloads: JSON rows (median and spread over
+    repeats, first call apart, agreement with the peer) and a table. CPU backend; the thread
+    count is the same for Taichi, torch, scipy and open3d."""
+
+    out: Path = Path("outputs/bench_kernels.json")  # JSON rows (written atomically)
+    repeats: int | None = None  # timed repeats per row (None: 3 with --quick, else 9)
+    quick: bool = False  # small sizes, few repeats (about a minute)
+    only: Parts = ()  # run only this part (none given: every part)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        bad = [p for p in self.only if p not in PARTS]
+        if bad:
+            raise ValueError(f"--only: expected parts among {PARTS}, got {bad}")
+
+    @property
+    def timed_repeats(self) -> int:
+        """``repeats``, or its default."""
+        return self.repeats or (3 if self.quick else 9)
+
+    @property
+    def parts(self) -> set[str]:
+        """The parts to run."""
+        return set(self.only or PARTS)
+
+
+def run(cfg: KernelBench, argv: Sequence[str] = ()) -> int:
+    """Run the kernel benchmark of ``cfg``; ``argv`` (the options as typed) goes into the
+    markdown report's command line. Returns 0."""
     os.environ.setdefault("HNR_TAICHI_ARCH", "cpu")
-    torch.set_num_threads(args.threads)
-    os.environ["OMP_NUM_THREADS"] = str(args.threads)
+    torch.set_num_threads(cfg.threads)
+    os.environ["OMP_NUM_THREADS"] = str(cfg.threads)
     import hnr_taichi as ht
     from hnr_taichi import workloads
 
     ht.init("cpu")
-    repeats = args.repeats or (3 if args.quick else 9)
+    quick, repeats, parts = cfg.quick, cfg.timed_repeats, cfg.parts
     load_start = os.getloadavg()[0]
-    b = Bench(repeats, args.threads)
-    parts = set(args.only or ["knn", "composite", "sparse", "compile"])
-    print(
-        f"hnr-bench: cpu, {args.threads} threads, {repeats} repeats, quick={args.quick}", flush=True
-    )
+    b = Bench(repeats, cfg.threads)
+    print(f"hnr-bench: cpu, {cfg.threads} threads, {repeats} repeats, quick={quick}", flush=True)
     if "knn" in parts:
         o12, d12 = workloads.panorama_rays(n_views=12, grid=7)
         q_feat = _ray_queries(o12, d12, 256)
-        sizes = [10_000] if args.quick else [10_000, 100_000]
+        sizes = [10_000] if quick else [10_000, 100_000]
         for n in sizes:
             pts = workloads.indoor_cloud(n, seed=0)
             bench_knn(
@@ -626,11 +639,11 @@ def main(argv: list[str] | None = None) -> int:
                 1.0,
                 cell=1.0,
                 peers=True,
-                sklearn_peer=not args.quick,
-                ref_subset=256 if args.quick else 512,
+                sklearn_peer=not quick,
+                ref_subset=256 if quick else 512,
             )
-        n_rgb = 100_000 if args.quick else 1_000_000
-        n_rays = 512 if args.quick else 4096
+        n_rgb = 100_000 if quick else 1_000_000
+        n_rays = 512 if quick else 4096
         o, d = workloads.random_rays(n_rays, seed=1)
         bench_knn(
             b,
@@ -642,11 +655,11 @@ def main(argv: list[str] | None = None) -> int:
             cell=0.2,
             peers=True,
             sklearn_peer=False,
-            ref_subset=64 if args.quick else 128,
+            ref_subset=64 if quick else 128,
         )
         # a training batch: 16 environments, each its own 3,000-point feature cloud and the
         # samples of 4 x 12 future views of 7 x 7 rays
-        n_env = 4 if args.quick else 16
+        n_env = 4 if quick else 16
         o48, d48 = workloads.panorama_rays(n_views=48, grid=7)
         q48 = _ray_queries(o48, d48, 16)
         bench_knn_batched(
@@ -659,22 +672,28 @@ def main(argv: list[str] | None = None) -> int:
             1.0,
         )
     if "composite" in parts:
-        bench_composite(b, 512 if args.quick else 4096, 256, 3)
+        bench_composite(b, 512 if quick else 4096, 256, 3)
     if "sparse" in parts:
         from hnr_taichi.clip import bf16_supported
 
         dtype = torch.bfloat16 if bf16_supported() else torch.float32
-        bench_sparse(b, workloads.indoor_cloud(10_000 if args.quick else 100_000, seed=0), dtype)
+        bench_sparse(b, workloads.indoor_cloud(10_000 if quick else 100_000, seed=0), dtype)
     if "compile" in parts:
         bench_compile(b)
-    atomic_write_json(args.out, b.rows, indent=1)
-    print(f"wrote {len(b.rows)} rows to {args.out}")
-    if args.markdown is not None:
-        command = "hnr-bench kernels " + " ".join(args_in)
+    atomic_write_json(cfg.out, b.rows, indent=1)
+    print(f"wrote {len(b.rows)} rows to {cfg.out}")
+    if cfg.markdown is not None:
+        command = "hnr-bench kernels " + " ".join(argv)
         load = f"load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end"
-        write_text(args.markdown, markdown_report(b.rows, command.strip(), load))
-        print(f"wrote {args.markdown}")
+        write_text(cfg.markdown, markdown_report(b.rows, command.strip(), load))
+        print(f"wrote {cfg.markdown}")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``hnr-bench kernels``: options from :class:`KernelBench`; returns the exit status."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    return run_command("hnr-bench kernels", KernelBench, lambda cfg: run(cfg, args), args)
 
 
 def markdown_report(rows: list[dict], command: str, machine_note: str = "") -> str:

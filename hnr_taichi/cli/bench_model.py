@@ -22,20 +22,24 @@ ratios within one run.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import os
 import statistics
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
+from hnr_taichi.cli import CommandLineError, run_command
+
 from ..files import atomic_write_json
 from ..provenance import machine_versions
+from .bench_common import ReportOptions, check_int, comma_list
 
 VARIANTS = ("exact", "cap8", "ert", "dense")
 
@@ -461,253 +465,342 @@ def markdown_report(rows: list[dict[str, Any]], command: str, machine_note: str 
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    args_in = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="hnr-bench model", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("outputs/bench_model.json"))
-    parser.add_argument(
-        "--markdown",
-        type=Path,
-        default=None,
-        help="also write the speed and neighbour-search tables as markdown to this path",
-    )
-    parser.add_argument("--threads", type=int, default=2, help="torch / Taichi / peer threads")
-    parser.add_argument("--repeats", type=int, default=3, help="timed renders per row")
-    parser.add_argument("--steps", type=int, default=15, help="steps x 588 cloud features")
-    parser.add_argument("--candidates", type=int, default=4, help="candidates x 12 views")
-    parser.add_argument(
-        "--configs",
-        default="small,paper",
-        help="comma list: small, paper (random weights), trained (the --checkpoint's weights)",
-    )
-    parser.add_argument(
-        "--checkpoint",
-        type=Path,
-        default=None,
-        help="HNR checkpoint for the 'trained' config (trained densities: early termination "
-        "only drops samples with them)",
-    )
-    parser.add_argument("--dtypes", default="fp32,bf16", help="comma list: fp32, bf16")
-    parser.add_argument(
-        "--variants",
-        default="exact,cap8,ert",
-        help=f"comma list of {', '.join(VARIANTS)} (exact sparse sampling, the authors' cap "
-        "of 8 samples per ray, early ray termination, dense: every sample through the MLP)",
-    )
-    parser.add_argument(
-        "--ert-threshold",
-        type=float,
-        default=1e-3,
-        help="ert: drop a ray once its transmittance is below this",
-    )
-    parser.add_argument("--ert-round", type=int, default=16, help="ert: samples per ray per round")
-    parser.add_argument(
-        "--no-knn-peers",
-        action="store_true",
-        help="skip the neighbour-search rows (radius_knn vs scipy cKDTree and sklearn)",
-    )
-    parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--quick", action="store_true", help="small config, fp32+bf16, 1 repeat")
-    args = parser.parse_args(args_in)
-    if args.threads < 1:
-        parser.error(f"--threads: expected an int >= 1, got {args.threads}")
-    if not 0.0 < args.ert_threshold < 1.0:
-        parser.error(f"--ert-threshold: expected a value in (0, 1), got {args.ert_threshold}")
-    if args.ert_round < 1:
-        parser.error(f"--ert-round: expected an int >= 1, got {args.ert_round}")
-    configs = ["small"] if args.quick else [c for c in args.configs.split(",") if c]
-    dtypes = [d for d in args.dtypes.split(",") if d]
-    variants = [v for v in args.variants.split(",") if v]
-    if ("trained" in configs) != (args.checkpoint is not None):
-        parser.error("--checkpoint: expected exactly when --configs lists 'trained'")
-    if args.checkpoint is not None and not args.checkpoint.is_file():
-        parser.error(f"--checkpoint: expected an HNR checkpoint file, got {str(args.checkpoint)!r}")
-    for name, vals, allowed in (
-        ("--configs", configs, ("small", "paper", "trained")),
-        ("--dtypes", dtypes, ("fp32", "bf16")),
-        ("--variants", variants, VARIANTS),
-    ):
-        bad = [v for v in vals if v not in allowed]
-        if bad or not vals:
-            parser.error(f"{name}: expected a comma list of {allowed}, got {bad or vals}")
-    # exact first: the other variants report their cosine similarity to it
-    variants = sorted(dict.fromkeys(variants), key=lambda v: v != "exact")
-    repeats = 1 if args.quick else max(1, args.repeats)
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda: torch sees no CUDA device")
-    torch.set_num_threads(args.threads)
-    os.environ.setdefault("HNR_TAICHI_ARCH", "cuda" if device.type == "cuda" else "cpu")
+CONFIGS = ("small", "paper", "trained")
+DTYPES = ("fp32", "bf16")
 
+
+@dataclass(frozen=True)
+class ModelBench(ReportOptions):
+    """Milliseconds per rendered future view: the whole region-level render of candidates x 12
+    views in one batch on a house-like feature cloud, per config, precision and sampling
+    variant (exact: every kept sample through the MLP; cap8: the authors' cap of 8 samples per
+    ray; ert: early ray termination; dense: no sparse culling), with the per-stage breakdown;
+    then the exact render's neighbour search against scipy's cKDTree and scikit-learn's."""
+
+    out: Path = Path("outputs/bench_model.json")  # JSON rows (rewritten atomically after each)
+    repeats: int = 3  # timed renders per row (1 with --quick; dense rows: 1)
+    steps: int = 15  # walk steps: the cloud has steps x 588 features
+    candidates: int = 4  # candidates per batch, 12 future views each
+    configs: str = "small,paper"  # comma list: small, paper (random weights), trained
+    checkpoint: Path | None = None  # HNR checkpoint of the 'trained' config (exactly with it)
+    dtypes: str = "fp32,bf16"  # comma list: fp32, bf16
+    variants: str = "exact,cap8,ert"  # comma list: exact, cap8, ert, dense
+    ert_threshold: float = 1e-3  # ert: drop a ray once its transmittance is below this
+    ert_round: int = 16  # ert: samples per ray per round
+    knn_peers: bool = True  # the neighbour-search rows (radius_knn vs scipy and sklearn)
+    device: str = "cpu"  # torch device: cpu or cuda
+    seed: int = 0  # seed of the cloud, the candidates and the random weights
+    quick: bool = False  # the small config only, 1 repeat
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.ert_threshold < 1.0:
+            raise ValueError(
+                f"--ert-threshold: expected a value in (0, 1), got {self.ert_threshold}"
+            )
+        check_int("--ert-round", self.ert_round, 1)
+        check_int("--steps", self.steps, 1)
+        check_int("--candidates", self.candidates, 1)
+        if ("trained" in self.config_names) != (self.checkpoint is not None):
+            raise ValueError("--checkpoint: expected exactly when --configs lists 'trained'")
+        _ = self.dtype_names, self.variant_names  # reading them checks the comma lists
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"--device: expected cpu or cuda, got {self.device!r}") from exc
+
+    @property
+    def config_names(self) -> list[str]:
+        """The configs to run (``small`` alone with ``quick``)."""
+        return ["small"] if self.quick else comma_list("--configs", self.configs, CONFIGS)
+
+    @property
+    def dtype_names(self) -> list[str]:
+        """The precisions to run."""
+        return comma_list("--dtypes", self.dtypes, DTYPES)
+
+    @property
+    def variant_names(self) -> list[str]:
+        """The sampling variants, ``exact`` first: the others report their cosine to it."""
+        names = comma_list("--variants", self.variants, VARIANTS)
+        return sorted(dict.fromkeys(names), key=lambda v: v != "exact")
+
+    @property
+    def timed_repeats(self) -> int:
+        """Timed renders per row."""
+        return 1 if self.quick else self.repeats
+
+
+class _Workload(NamedTuple):
+    """What every row renders: the feature cloud and the candidates' panorama poses."""
+
+    device: torch.device
+    cloud: Any
+    poses: torch.Tensor
+    sizes: dict[str, int]
+
+    @property
+    def n_views(self) -> int:
+        return int(self.poses.shape[0])
+
+
+_HEADER = (
+    f"{'config':<6} {'dtype':<5} {'variant':<6} {'ms/view':>8} {'iqr':>6} {'min':>7} "
+    f"{'samp/ray':>8} "
+    f"{'MLP GF/s':>8} {'roof%':>5} {'non-MLP%':>8}  breakdown ms/view"
+)
+
+
+def _start_backend(cfg: ModelBench) -> torch.device:
+    """The device of ``cfg``, with torch's threads and Taichi's backend set for it."""
+    if cfg.checkpoint is not None and not cfg.checkpoint.is_file():
+        raise FileNotFoundError(
+            f"--checkpoint: expected an HNR checkpoint file, got {str(cfg.checkpoint)!r}"
+        )
+    device = torch.device(cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise CommandLineError("--device cuda: torch sees no CUDA device")
+    torch.set_num_threads(cfg.threads)
+    os.environ.setdefault("HNR_TAICHI_ARCH", "cuda" if device.type == "cuda" else "cpu")
     import hnr_taichi as ht
-    from hnr_taichi.clip import bf16_supported
-    from hnr_taichi.model import HNR, HNRConfig
 
     ht.init("cuda" if device.type == "cuda" else "cpu")
-    load_start = os.getloadavg()[0]
-    versions = machine_versions()
-    rows: list[dict[str, Any]] = []
-    cloud, walk = house_cloud(args.steps, args.seed, device)
-    poses = candidate_poses(walk, args.candidates, args.seed).to(device)
+    return device
+
+
+def _workload(cfg: ModelBench, device: torch.device) -> _Workload:
+    """The house cloud of ``cfg.steps`` steps and the poses of ``cfg.candidates`` candidates;
+    prints what the run measures."""
+    from hnr_taichi.clip import bf16_supported
+
+    cloud, walk = house_cloud(cfg.steps, cfg.seed, device)
+    poses = candidate_poses(walk, cfg.candidates, cfg.seed).to(device)
     n_views = poses.shape[0]
     sizes = {
         "cloud_points": len(cloud),
-        "candidates": args.candidates,
+        "candidates": cfg.candidates,
         "views": n_views,
         "rays": n_views * 49,
     }
     print(
-        f"hnr-bench model: {device}, {args.threads} threads, {repeats} repeats, "
-        f"{len(cloud)} features, {n_views} views ({args.candidates} candidates x 12), "
+        f"hnr-bench model: {device}, {cfg.threads} threads, {cfg.timed_repeats} repeats, "
+        f"{len(cloud)} features, {n_views} views ({cfg.candidates} candidates x 12), "
         f"bf16 matrix units: {bf16_supported(device)}",
         flush=True,
     )
-    roof = matmul_roofline(device, repeats, dtypes=tuple(dict.fromkeys(["fp32", *dtypes])))
-    rows.append({"op": "matmul_2048", "sizes": {"n": 2048}, "gflops": roof, "versions": versions})
+    return _Workload(device, cloud, poses, sizes)
+
+
+def _roofline_row(cfg: ModelBench, device: torch.device, versions: dict) -> dict[str, Any]:
+    """The matrix-product roofline of the run's precisions (fp32 always), printed."""
+    dtypes = tuple(dict.fromkeys(["fp32", *cfg.dtype_names]))
+    roof = matmul_roofline(device, cfg.timed_repeats, dtypes=dtypes)
     print(f"roofline 2048^3 matmul: fp32 {roof['fp32']:.0f} GFLOP/s, bf16 {roof['bf16']:.0f}")
-    header = (
-        f"{'config':<6} {'dtype':<5} {'variant':<6} {'ms/view':>8} {'iqr':>6} {'min':>7} "
-        f"{'samp/ray':>8} "
-        f"{'MLP GF/s':>8} {'roof%':>5} {'non-MLP%':>8}  breakdown ms/view"
+    return {"op": "matmul_2048", "sizes": {"n": 2048}, "gflops": roof, "versions": versions}
+
+
+def _model_for(cfg: ModelBench, cname: str, variant: str, device: torch.device):
+    """The HNR of config ``cname`` for ``variant`` in eval mode, dropout off (the same random
+    weights for every variant of a config)."""
+    from hnr_taichi.model import HNR, HNRConfig
+
+    overrides: dict[str, Any] = {"dropout": 0.0}
+    if variant == "dense":
+        overrides["sample_radius"] = 1e3  # keep every sample: no sparse culling
+    if cname == "trained":
+        model = HNR.load(cfg.checkpoint, map_location=device)
+        model_cfg = dataclasses.replace(model.cfg, **overrides)
+        if model_cfg != model.cfg:
+            state = model.state_dict()
+            model = HNR(model_cfg).to(device)
+            model.load_state_dict(state)
+        return model.eval()
+    base = HNRConfig.paper if cname == "paper" else HNRConfig.small
+    torch.manual_seed(cfg.seed)  # same weights for every variant
+    return HNR(base(**overrides)).to(device).eval()
+
+
+def _prepare(model, work: _Workload) -> tuple[Any, float]:
+    """``model.prepare`` of the cloud and its milliseconds."""
+    t0 = time.perf_counter()
+    prepared = model.prepare(work.cloud)
+    _sync(work.device)
+    return prepared, 1e3 * (time.perf_counter() - t0)
+
+
+def _render_row(
+    cfg: ModelBench,
+    cname: str,
+    variant: str,
+    dname: str,
+    model,
+    prepared,
+    grid_ms: float,
+    work: _Workload,
+    roof: dict[str, float],
+    versions: dict,
+) -> tuple[Any, dict[str, Any]]:
+    """Time the renders of one (config, variant, dtype); returns the last output and its row
+    (timing, per-view breakdown, MLP throughput against the roofline, ert's sample counts)."""
+    reps = 1 if variant == "dense" else cfg.timed_repeats
+    out, st, stages = bench_one(
+        model,
+        prepared,
+        work.poses,
+        variant,
+        reps,
+        work.device,
+        ert_threshold=cfg.ert_threshold,
+        ert_round=cfg.ert_round,
     )
-    for cname in configs:
-        print(header)
-        exact_out: dict[str, Any] = {}  # dtype -> the exact render's output
-        exact_rows: dict[str, dict[str, Any]] = {}  # dtype -> the exact render's row
-        exact_model = exact_prepared = None
-        for variant in variants:
-            overrides = {"dropout": 0.0}
-            if variant == "dense":
-                overrides["sample_radius"] = 1e3  # keep every sample: no sparse culling
-            if cname == "trained":
-                model = HNR.load(args.checkpoint, map_location=device)
-                cfg = dataclasses.replace(model.cfg, **overrides)
-                if cfg != model.cfg:
-                    state = model.state_dict()
-                    model = HNR(cfg).to(device)
-                    model.load_state_dict(state)
-                model = model.eval()
-            else:
-                base = HNRConfig.paper if cname == "paper" else HNRConfig.small
-                cfg = base(**overrides)
-                torch.manual_seed(args.seed)  # same weights for every variant
-                model = HNR(cfg).to(device).eval()
-            t0 = time.perf_counter()
-            prepared = model.prepare(cloud)
-            _sync(device)
-            grid_ms = 1e3 * (time.perf_counter() - t0)
-            if variant == "exact":
-                exact_model, exact_prepared = model, prepared
-            reference = None
-            for dname in dtypes:
-                model.set_precision(dname)
-                reps = 1 if variant == "dense" else repeats
-                out, st, stages = bench_one(
-                    model,
-                    prepared,
-                    poses,
-                    variant,
-                    reps,
-                    device,
-                    ert_threshold=args.ert_threshold,
-                    ert_round=args.ert_round,
-                )
-                per_view = st["median_ms"] / n_views
-                breakdown = {k: 1e3 * v / n_views for k, v in stages.items()}
-                mlp_s = stages.get("mlp", 0.0)
-                flops = mlp_flops(cfg, out.n_samples, len(cloud))
-                gflops = flops / mlp_s / 1e9 if mlp_s > 0 else float("nan")
-                total_stage = sum(breakdown.values())
-                heavy = breakdown.get("mlp", 0.0) + breakdown.get("view_encoder", 0.0)
-                non_mlp = (total_stage - heavy) / total_stage if total_stage > 0 else float("nan")
-                row = {
-                    "op": "render_view",
-                    "config": cname,
-                    "dtype": dname,
-                    "variant": variant,
-                    "sizes": sizes,
-                    **st,
-                    "ms_per_view": per_view,
-                    "iqr_ms_per_view": st["iqr_ms"] / n_views,
-                    "min_ms_per_view": st["min_ms"] / n_views,
-                    "n_samples": out.n_samples,
-                    "samples_per_ray": out.n_samples / (n_views * 49),
-                    "breakdown_ms_per_view": breakdown,
-                    "mlp_gflops": gflops,
-                    "mlp_roofline_fraction": gflops / roof[dname],
-                    "non_mlp_fraction": non_mlp,
-                    "build_grid_ms": grid_ms,
-                    "device": str(device),
-                    "threads": args.threads,
-                    "versions": versions,
-                }
-                if variant == "ert":
-                    with torch.no_grad():
-                        kept = model.sample(prepared, poses).t.shape[0]
-                    row.update(
-                        ert_threshold=args.ert_threshold,
-                        ert_round=args.ert_round,
-                        kept_samples_per_ray=kept / (n_views * 49),
-                        evaluated_fraction=out.n_samples / kept if kept else float("nan"),
-                    )
-                if dname == "fp32":
-                    reference = out
-                elif reference is not None:
-                    row["cos_to_fp32"] = {
-                        "views": _cos(out.views, reference.views),
-                        "regions": _cos(out.regions, reference.regions),
-                        "rendered": _cos(out.rendered, reference.rendered),
-                    }
-                if variant == "exact":
-                    exact_out[dname], exact_rows[dname] = out, row
-                elif dname in exact_out:
-                    ref = exact_out[dname]
-                    row["cos_to_exact"] = {
-                        "views": _cos(out.views, ref.views),
-                        "regions": _cos(out.regions, ref.regions),
-                        "rendered": _cos(out.rendered, ref.rendered),
-                    }
-                rows.append(row)
-                atomic_write_json(args.out, rows, indent=1)
-                parts = " ".join(f"{k} {v:.2f}" for k, v in breakdown.items() if k != "rays")
-                notes = []
-                cos = _cos_min(row, "cos_to_fp32")
-                if cos is not None:
-                    notes.append(f"cos(bf16, fp32) views min {cos:.5f}")
-                cos = _cos_min(row, "cos_to_exact")
-                if cos is not None:
-                    notes.append(f"cos({variant}, exact) views min {cos:.5f}")
-                cos_txt = "".join("  " + n for n in notes)
-                print(
-                    f"{cname:<6} {dname:<5} {variant:<6} {per_view:>8.2f} "
-                    f"{row['iqr_ms_per_view']:>6.2f} {st['min_ms'] / n_views:>7.2f} "
-                    f"{row['samples_per_ray']:>8.1f} "
-                    f"{gflops:>8.0f} {100 * row['mlp_roofline_fraction']:>5.0f} "
-                    f"{100 * non_mlp:>8.1f}  {parts}{cos_txt}",
-                    flush=True,
-                )
-        if not args.no_knn_peers and exact_model is not None:
-            knn_rows = bench_neighbor_search(
-                exact_model, exact_prepared, poses, exact_rows, repeats, args.threads, device
+    n_views = work.n_views
+    breakdown = {k: 1e3 * v / n_views for k, v in stages.items()}
+    mlp_s = stages.get("mlp", 0.0)
+    flops = mlp_flops(model.cfg, out.n_samples, len(work.cloud))
+    gflops = flops / mlp_s / 1e9 if mlp_s > 0 else float("nan")
+    total_stage = sum(breakdown.values())
+    heavy = breakdown.get("mlp", 0.0) + breakdown.get("view_encoder", 0.0)
+    non_mlp = (total_stage - heavy) / total_stage if total_stage > 0 else float("nan")
+    row = {
+        "op": "render_view",
+        "config": cname,
+        "dtype": dname,
+        "variant": variant,
+        "sizes": work.sizes,
+        **st,
+        "ms_per_view": st["median_ms"] / n_views,
+        "iqr_ms_per_view": st["iqr_ms"] / n_views,
+        "min_ms_per_view": st["min_ms"] / n_views,
+        "n_samples": out.n_samples,
+        "samples_per_ray": out.n_samples / (n_views * 49),
+        "breakdown_ms_per_view": breakdown,
+        "mlp_gflops": gflops,
+        "mlp_roofline_fraction": gflops / roof[dname],
+        "non_mlp_fraction": non_mlp,
+        "build_grid_ms": grid_ms,
+        "device": str(work.device),
+        "threads": cfg.threads,
+        "versions": versions,
+    }
+    if variant == "ert":
+        with torch.no_grad():
+            kept = model.sample(prepared, work.poses).t.shape[0]
+        row.update(
+            ert_threshold=cfg.ert_threshold,
+            ert_round=cfg.ert_round,
+            kept_samples_per_ray=kept / (n_views * 49),
+            evaluated_fraction=out.n_samples / kept if kept else float("nan"),
+        )
+    return out, row
+
+
+def _cos_outputs(out, ref) -> dict[str, dict[str, float]]:
+    """Cosine similarities of two renders' views, regions and rendered features."""
+    return {
+        "views": _cos(out.views, ref.views),
+        "regions": _cos(out.regions, ref.regions),
+        "rendered": _cos(out.rendered, ref.rendered),
+    }
+
+
+def _print_render_row(row: dict[str, Any]) -> None:
+    """One line of the speed table."""
+    parts = " ".join(f"{k} {v:.2f}" for k, v in row["breakdown_ms_per_view"].items() if k != "rays")
+    notes = []
+    cos = _cos_min(row, "cos_to_fp32")
+    if cos is not None:
+        notes.append(f"cos(bf16, fp32) views min {cos:.5f}")
+    cos = _cos_min(row, "cos_to_exact")
+    if cos is not None:
+        notes.append(f"cos({row['variant']}, exact) views min {cos:.5f}")
+    cos_txt = "".join("  " + n for n in notes)
+    print(
+        f"{row['config']:<6} {row['dtype']:<5} {row['variant']:<6} {row['ms_per_view']:>8.2f} "
+        f"{row['iqr_ms_per_view']:>6.2f} {row['min_ms_per_view']:>7.2f} "
+        f"{row['samples_per_ray']:>8.1f} "
+        f"{row['mlp_gflops']:>8.0f} {100 * row['mlp_roofline_fraction']:>5.0f} "
+        f"{100 * row['non_mlp_fraction']:>8.1f}  {parts}{cos_txt}",
+        flush=True,
+    )
+
+
+def _bench_config(
+    cfg: ModelBench,
+    cname: str,
+    work: _Workload,
+    roof: dict[str, float],
+    versions: dict,
+    rows: list[dict[str, Any]],
+) -> None:
+    """The render rows of config ``cname`` (every variant and dtype), then its neighbour-search
+    rows; each row is appended to ``rows`` and ``rows`` rewritten to ``cfg.out``."""
+    print(_HEADER)
+    exact_out: dict[str, Any] = {}  # dtype -> the exact render's output
+    exact_rows: dict[str, dict[str, Any]] = {}  # dtype -> the exact render's row
+    exact: tuple[Any, Any] | None = None  # the exact variant's model and prepared cloud
+    for variant in cfg.variant_names:
+        model = _model_for(cfg, cname, variant, work.device)
+        prepared, grid_ms = _prepare(model, work)
+        if variant == "exact":
+            exact = (model, prepared)
+        reference = None
+        for dname in cfg.dtype_names:
+            model.set_precision(dname)
+            out, row = _render_row(
+                cfg, cname, variant, dname, model, prepared, grid_ms, work, roof, versions
             )
-            for r in knn_rows:
-                r.update(config=cname, versions=versions)
-            rows.extend(knn_rows)
-            atomic_write_json(args.out, rows, indent=1)
-            print_knn_rows(cname, knn_rows)
-        elif not args.no_knn_peers:
-            print(f"neighbour search rows of {cname} skipped: they need the exact variant")
-    atomic_write_json(args.out, rows, indent=1)
-    print(f"wrote {len(rows)} rows to {args.out}")
-    if args.markdown is not None:
+            if dname == "fp32":
+                reference = out
+            elif reference is not None:
+                row["cos_to_fp32"] = _cos_outputs(out, reference)
+            if variant == "exact":
+                exact_out[dname], exact_rows[dname] = out, row
+            elif dname in exact_out:
+                row["cos_to_exact"] = _cos_outputs(out, exact_out[dname])
+            rows.append(row)
+            atomic_write_json(cfg.out, rows, indent=1)
+            _print_render_row(row)
+    if not cfg.knn_peers:
+        return
+    if exact is None:
+        print(f"neighbour search rows of {cname} skipped: they need the exact variant")
+        return
+    knn_rows = bench_neighbor_search(
+        *exact, work.poses, exact_rows, cfg.timed_repeats, cfg.threads, work.device
+    )
+    for r in knn_rows:
+        r.update(config=cname, versions=versions)
+    rows.extend(knn_rows)
+    atomic_write_json(cfg.out, rows, indent=1)
+    print_knn_rows(cname, knn_rows)
+
+
+def run(cfg: ModelBench, argv: Sequence[str] = ()) -> int:
+    """Run the model benchmark of ``cfg``; ``argv`` (the options as typed) goes into the
+    markdown report's command line. Returns 0."""
+    device = _start_backend(cfg)
+    load_start = os.getloadavg()[0]
+    versions = machine_versions()
+    work = _workload(cfg, device)
+    rows: list[dict[str, Any]] = [_roofline_row(cfg, device, versions)]
+    for cname in cfg.config_names:
+        _bench_config(cfg, cname, work, rows[0]["gflops"], versions, rows)
+    atomic_write_json(cfg.out, rows, indent=1)
+    print(f"wrote {len(rows)} rows to {cfg.out}")
+    if cfg.markdown is not None:
         from .bench_common import write_text
 
-        command = "hnr-bench model " + " ".join(args_in)
+        command = "hnr-bench model " + " ".join(argv)
         load = f"load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end"
-        write_text(args.markdown, markdown_report(rows, command.strip(), load))
-        print(f"wrote {args.markdown}")
+        write_text(cfg.markdown, markdown_report(rows, command.strip(), load))
+        print(f"wrote {cfg.markdown}")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``hnr-bench model``: options from :class:`ModelBench`; returns the exit status."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    return run_command("hnr-bench model", ModelBench, lambda cfg: run(cfg, args), args)
 
 
 if __name__ == "__main__":  # pragma: no cover

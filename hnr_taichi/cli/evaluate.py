@@ -31,13 +31,13 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.hnr_eval import BIN_EDGES, BIN_NAMES, EvalConfig, adapt_k, evaluate, plot_png
 
@@ -60,23 +60,11 @@ def _table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point (options generated from :class:`EvalConfig`): writes
-    ``eval.json`` and ``eval.png``; returns the exit status (0; 1 with one line for a bad
-    checkpoint or configuration)."""
-    from hnr_taichi.cli import exit_status
-
-    return exit_status("hnr-eval", run_cli, argv)
-
-
-def run_cli(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    """`main`'s work; returns the evaluation result (what ``eval.json`` holds)."""
-    import tyro
-
+def _work(cfg: EvalConfig) -> dict[str, Any]:
+    """`main`'s work: evaluate, write ``eval.json`` and ``eval.png``, print the table; returns
+    the evaluation result (what ``eval.json`` holds)."""
     import hnr_taichi
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    cfg = tyro.cli(EvalConfig, args=args, description=__doc__)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
     )
@@ -89,6 +77,13 @@ def run_cli(argv: Sequence[str] | None = None) -> dict[str, Any]:
     print(_table(result))
     print(f"hnr-eval: wrote {out / 'eval.json'} and {out / 'eval.png'}")
     return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point (options generated from :class:`EvalConfig`): writes
+    ``eval.json`` and ``eval.png``; returns the exit status: 0; 2 with one line for a bad
+    value; 1 with one line for a checkpoint or file it cannot use."""
+    return run_command("hnr-eval", EvalConfig, _work, argv, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 from collections.abc import Sequence
 from typing import Any
 
 import torch
 
+from hnr_taichi.cli import run_command
 from hnr_taichi.pretrain import PretrainConfig, PretrainResult, pretrain
 
 __all__ = ["main", "run"]
@@ -67,20 +67,9 @@ def run(cfg: PretrainConfig) -> PretrainResult:
             bar.close()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point (options generated from :class:`PretrainConfig`); returns the
-    exit status (0; 1 with one line for a bad configuration or a missing checkpoint)."""
-    from hnr_taichi.cli import exit_status
-
-    return exit_status("hnr-pretrain", run_cli, argv)
-
-
-def run_cli(argv: Sequence[str] | None = None) -> PretrainResult:
-    """`main`'s work; returns the :class:`PretrainResult`."""
-    import tyro
-
-    args = list(sys.argv[1:] if argv is None else argv)
-    cfg = tyro.cli(PretrainConfig, args=args, description=__doc__)
+def _work(cfg: PretrainConfig) -> PretrainResult:
+    """`main`'s work: join the torchrun group (if any), pre-train, print the summary line on
+    rank 0; returns the :class:`PretrainResult`."""
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
     )
@@ -98,6 +87,13 @@ def run_cli(argv: Sequence[str] | None = None) -> PretrainResult:
             f"losses {result.losses}, checkpoint {result.checkpoint}"
         )
     return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point (options generated from :class:`PretrainConfig`); returns the
+    exit status: 0; 2 with one line for a bad value; 1 with one line for a job that could not
+    run (a missing checkpoint to resume, ...)."""
+    return run_command("hnr-pretrain", PretrainConfig, _work, argv, description=__doc__)
 
 
 if __name__ == "__main__":

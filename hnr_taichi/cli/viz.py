@@ -21,14 +21,19 @@ Examples::
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
+import tyro
+
+from hnr_taichi.cli import run_command
 
 try:  # open3d needs system libraries (libusb, libgomp, EGL / Vulkan): report what is missing
     import open3d as o3d
@@ -36,7 +41,7 @@ try:  # open3d needs system libraries (libusb, libgomp, EGL / Vulkan): report wh
     from hnr_taichi import geometry
     from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud, lift_features
     from hnr_taichi.world import World
-    from hnr_taichi.world.up_axis import UP_HELP, up_argument
+    from hnr_taichi.world.up_axis import parse_up
     from hnr_taichi.world.visualize import (
         OffscreenUnavailableError,
         mesh_to_open3d,
@@ -48,30 +53,134 @@ try:  # open3d needs system libraries (libusb, libgomp, EGL / Vulkan): report wh
     )
 except ImportError as _exc:  # pragma: no cover (depends on the machine)
     _IMPORT_ERROR: ImportError | None = _exc
+
+    class OffscreenUnavailableError(RuntimeError):  # type: ignore[no-redef]
+        """Stands in for the renderer's error where open3d cannot be imported."""
+
 else:
     _IMPORT_ERROR = None
 
 logger = logging.getLogger("hnr_taichi.cli.viz")
 
 
-def _add_world_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="house generator seed")
-    p.add_argument("--rooms", type=int, default=4, help="number of rooms (2-8)")
-    p.add_argument("--mesh", type=Path, default=None, help="load this mesh file instead")
-    p.add_argument("--up", type=up_argument, default="auto", help="--mesh: " + UP_HELP)
+Verbose = Annotated[bool, tyro.conf.arg(aliases=("-v",))]
+LogKind = Literal["clip", "hnr", "policy", "waypoints"]
 
 
-def _add_view_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--width", type=int, default=800)
-    p.add_argument("--height", type=int, default=600)
-    p.add_argument("--eye", type=float, nargs=3, default=None, help="camera position (auto)")
-    p.add_argument("--look-at", type=float, nargs=3, default=None, help="camera target (auto)")
-    p.add_argument("--show", action="store_true", help="open the interactive window instead")
+@dataclass(frozen=True)
+class VizOptions:
+    """What every ``hnr-viz`` subcommand takes."""
+
+    verbose: Verbose = False  # debug logging
+
+    def __post_init__(self) -> None:
+        pass
 
 
-def _world(args: argparse.Namespace) -> World:
+@dataclass(frozen=True)
+class WorldOptions(VizOptions):
+    """The house to draw: generated from a seed, or a mesh file."""
+
+    seed: int = 0  # house generator seed (and of the random points and paths)
+    rooms: int = 4  # number of rooms of the generated house (2-8)
+    mesh: Path | None = None  # load this mesh file instead of generating a house
+    up: str = "auto"  # --mesh's up axis: auto, z, y, x, -z, -y, -x, or 9 numbers (a rotation)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        n = self.rooms
+        if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= 8:
+            raise ValueError(f"--rooms: expected an int from 2 to 8, got {n!r}")
+        if _IMPORT_ERROR is None:
+            parse_up(self.up)
+
+
+@dataclass(frozen=True)
+class ViewOptions(VizOptions):
+    """The picture: its size and camera, or the interactive window."""
+
+    width: int = 800  # picture width, pixels
+    height: int = 600  # picture height, pixels
+    eye: tuple[float, float, float] | None = None  # camera position (None: automatic)
+    look_at: tuple[float, float, float] | None = None  # camera target (None: automatic)
+    show: bool = False  # open the interactive open3d window instead of writing a PNG
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"--{name}: expected an int >= 1, got {v!r}")
+
+
+@dataclass(frozen=True)
+class HouseViz(ViewOptions, WorldOptions):
+    """Render a house mesh (ceilings removed) to PNG."""
+
+    path: bool = False  # draw a random shortest path
+    out: Path = Path("outputs/house.png")  # the PNG
+
+
+@dataclass(frozen=True)
+class MapViz(WorldOptions):
+    """Top-down map PNG (rooms, objects, navigable region)."""
+
+    path: bool = False  # draw a random shortest path
+    ppm: float = 80.0  # pixels per metre of the map
+    out: Path = Path("outputs/map.png")  # the PNG
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.ppm > 0:
+            raise ValueError(f"--ppm: expected pixels per metre > 0, got {self.ppm!r}")
+
+
+@dataclass(frozen=True)
+class PanoramaViz(WorldOptions):
+    """12-view RGB + depth strip at a random navigable point."""
+
+    heading: float = 0.0  # heading of the first view, degrees
+    resolution: int = 224  # side of each view, pixels
+    out: Path = Path("outputs/panorama.png")  # the PNG
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        r = self.resolution
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"--resolution: expected an int >= 1, got {r!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CloudViz(ViewOptions):
+    """Render a saved FeatureCloud / RGBPointCloud .npz."""
+
+    cloud: tyro.conf.Positional[Path]  # the .npz file (FeatureCloud or RGBPointCloud)
+    colours: Literal["pca", "rgb"] = "pca"  # feature cloud colours: PCA of the features, or RGB
+    out: Path = Path("outputs/cloud.png")  # the PNG
+
+
+@dataclass(frozen=True, kw_only=True)
+class LogViz(VizOptions):
+    """Training curves of a run's log.jsonl (and TensorBoard events from it)."""
+
+    run: tyro.conf.Positional[Path]  # run folder with log.jsonl, or the JSONL file
+    out: Path | None = None  # the PNG (None: <run>/curves.png)
+    kind: LogKind | None = None  # which training wrote the log (None: told by its fields)
+    tensorboard: bool = False  # also convert the log into TensorBoard events
+    tb_dir: Path | None = None  # events folder (None: <run>/tensorboard)
+    overwrite: bool = False  # replace the event files already in --tb-dir
+
+
+@dataclass(frozen=True)
+class DemoViz(ViewOptions, WorldOptions):
+    """Walk a path: panorama, map, both clouds, house PNGs."""
+
+    out: Path = Path("outputs/viz")  # folder of the pictures and the two clouds
+
+
+def _world(args: WorldOptions) -> World:
     if args.mesh is not None:
-        return World.from_file(args.mesh, up=args.up)
+        return World.from_file(args.mesh, up=parse_up(args.up))
     return World.from_seed(args.seed, args.rooms)
 
 
@@ -83,7 +192,7 @@ def _demo_path(world: World, rng: np.random.Generator) -> np.ndarray:
     return world.shortest_path(start, far)
 
 
-def _emit(geoms: list, out: Path, args: argparse.Namespace) -> None:
+def _emit(geoms: list, out: Path, args: ViewOptions) -> None:
     if args.show:
         show(geoms)
         return
@@ -91,7 +200,7 @@ def _emit(geoms: list, out: Path, args: argparse.Namespace) -> None:
     print(f"wrote {out}")
 
 
-def cmd_house(args: argparse.Namespace) -> None:
+def cmd_house(args: HouseViz) -> None:
     world = _world(args)
     geoms = [mesh_to_open3d(world.mesh)]
     if args.path:
@@ -103,7 +212,7 @@ def cmd_house(args: argparse.Namespace) -> None:
     _emit(geoms, args.out, args)
 
 
-def cmd_map(args: argparse.Namespace) -> None:
+def cmd_map(args: MapViz) -> None:
     from hnr_taichi.plots import save_figure, world_map_figure
 
     world = _world(args)
@@ -112,7 +221,7 @@ def cmd_map(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
-def cmd_log(args: argparse.Namespace) -> None:
+def cmd_log(args: LogViz) -> None:
     from hnr_taichi.plots import save_figure, training_log_figure
     from hnr_taichi.runlog import (
         SCHEMAS,
@@ -139,7 +248,7 @@ def cmd_log(args: argparse.Namespace) -> None:
         )
 
 
-def cmd_panorama(args: argparse.Namespace) -> None:
+def cmd_panorama(args: PanoramaViz) -> None:
     world = _world(args)
     p = world.sample_navigable_point(np.random.default_rng(args.seed))[0]
     res = world.render_panorama(p, math.radians(args.heading), resolution=args.resolution)
@@ -148,7 +257,7 @@ def cmd_panorama(args: argparse.Namespace) -> None:
     print(f"wrote {args.out} (agent at {np.round(p, 2).tolist()})")
 
 
-def cmd_cloud(args: argparse.Namespace) -> None:
+def cmd_cloud(args: CloudViz) -> None:
     if not args.cloud.is_file():
         raise ValueError(f"cloud: expected an existing .npz file, got {str(args.cloud)!r}")
     try:
@@ -179,7 +288,7 @@ def _below(pc: o3d.geometry.PointCloud, zmax: float) -> o3d.geometry.PointCloud:
     return pc.select_by_index(keep.tolist())
 
 
-def cmd_demo(args: argparse.Namespace) -> None:
+def cmd_demo(args: DemoViz) -> None:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     world = _world(args)
@@ -253,70 +362,26 @@ def cmd_demo(args: argparse.Namespace) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hnr-viz", description=__doc__.split("\n")[0])
-    ap.add_argument("-v", "--verbose", action="store_true")
-    sub = ap.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("house", help="render a house mesh (ceilings removed) to PNG")
-    _add_world_args(p)
-    _add_view_args(p)
-    p.add_argument("--path", action="store_true", help="draw a random shortest path")
-    p.add_argument("--out", type=Path, default=Path("outputs/house.png"))
-    p.set_defaults(func=cmd_house)
-
-    p = sub.add_parser("map", help="top-down map PNG (rooms, objects, navigable region)")
-    _add_world_args(p)
-    p.add_argument("--path", action="store_true", help="draw a random shortest path")
-    p.add_argument("--ppm", type=float, default=80.0, help="pixels per metre of the map")
-    p.add_argument("--out", type=Path, default=Path("outputs/map.png"))
-    p.set_defaults(func=cmd_map)
-
-    p = sub.add_parser("panorama", help="12-view RGB + depth strip at a random navigable point")
-    _add_world_args(p)
-    p.add_argument("--heading", type=float, default=0.0, help="degrees")
-    p.add_argument("--resolution", type=int, default=224)
-    p.add_argument("--out", type=Path, default=Path("outputs/panorama.png"))
-    p.set_defaults(func=cmd_panorama)
-
-    p = sub.add_parser("cloud", help="render a saved FeatureCloud / RGBPointCloud .npz")
-    p.add_argument("cloud", type=Path)
-    p.add_argument("--colours", choices=["pca", "rgb"], default="pca")
-    _add_view_args(p)
-    p.add_argument("--out", type=Path, default=Path("outputs/cloud.png"))
-    p.set_defaults(func=cmd_cloud)
-
-    p = sub.add_parser(
-        "log", help="training curves of a run's log.jsonl (and TensorBoard events from it)"
-    )
-    p.add_argument("run", type=Path, help="run folder with log.jsonl, or the JSONL file")
-    p.add_argument("--out", type=Path, default=None, help="PNG (default: <run>/curves.png)")
-    p.add_argument(
-        "--kind",
-        choices=("clip", "hnr", "policy", "waypoints"),
-        default=None,
-        help="which training wrote the log (default: detected from its fields)",
-    )
-    p.add_argument(
-        "--tensorboard",
-        action="store_true",
-        help="also convert the log into TensorBoard events (runs made before the trainings "
-        "wrote them)",
-    )
-    p.add_argument(
-        "--tb-dir", type=Path, default=None, help="events folder (default: <run>/tensorboard)"
-    )
-    p.add_argument(
-        "--overwrite", action="store_true", help="replace the event files already in --tb-dir"
-    )
-    p.set_defaults(func=cmd_log)
-
-    p = sub.add_parser("demo", help="walk a path: panorama, map, both clouds, house PNGs")
-    _add_world_args(p)
-    _add_view_args(p)
-    p.add_argument("--out", type=Path, default=Path("outputs/viz"))
-    p.set_defaults(func=cmd_demo)
-    return ap
+COMMANDS: dict[str, type[VizOptions]] = {
+    "house": HouseViz,
+    "map": MapViz,
+    "panorama": PanoramaViz,
+    "cloud": CloudViz,
+    "log": LogViz,
+    "demo": DemoViz,
+}
+_RUNS = {
+    HouseViz: cmd_house,
+    MapViz: cmd_map,
+    PanoramaViz: cmd_panorama,
+    CloudViz: cmd_cloud,
+    LogViz: cmd_log,
+    DemoViz: cmd_demo,
+}
+_DESCRIPTION = (
+    "Pictures of houses, panoramas, feature clouds, RGB point clouds and training curves "
+    "(headless PNGs by default; --show opens the interactive open3d window)."
+)
 
 
 def _import_error_message(exc: ImportError) -> str:
@@ -333,24 +398,39 @@ def _import_error_message(exc: ImportError) -> str:
     return f"hnr-viz: cannot import open3d: {text}.{hint}"
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if _IMPORT_ERROR is not None and args.command != "log":  # pragma: no cover (the machine)
+def _verbose_after_subcommand(argv: Sequence[str]) -> list[str]:
+    """``-v`` / ``--verbose`` before the subcommand (``hnr-viz -v map``) moved after it."""
+    args = list(argv)
+    lead = 0
+    while lead < len(args) and args[lead] in ("-v", "--verbose"):
+        lead += 1
+    if lead and lead < len(args) and args[lead] in COMMANDS:
+        return [args[lead], *args[:lead], *args[lead + 1 :]]
+    return args
+
+
+def _work(cfg: VizOptions) -> int:
+    if _IMPORT_ERROR is not None and not isinstance(cfg, LogViz):  # pragma: no cover (machine)
         print(_import_error_message(_IMPORT_ERROR), file=sys.stderr)
         return 2
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
+        level=logging.DEBUG if cfg.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
     try:
-        args.func(args)
+        _RUNS[type(cfg)](cfg)
     except OffscreenUnavailableError as exc:
         print(f"hnr-viz: {exc}", file=sys.stderr)
         return 2
-    except (ValueError, TypeError, FileNotFoundError) as exc:
-        print(f"hnr-viz: error: {exc}", file=sys.stderr)
-        return 1
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse the subcommand and its options (generated from :data:`COMMANDS`' settings), draw;
+    returns the exit status: 0; 2 with one line for a bad command line (or a machine whose
+    open3d cannot import or render offscreen); 1 for input it cannot use."""
+    args = _verbose_after_subcommand(sys.argv[1:] if argv is None else argv)
+    return run_command("hnr-viz", COMMANDS, _work, args, description=_DESCRIPTION)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Union
+from typing import Any
 
 from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.clip.captions import EMPTY_VIEW_TEMPLATES as EMPTY_VIEW_TEMPLATES
@@ -201,34 +201,33 @@ class ExportConfig:
     output: str = ""  # target ("" = assets/clip/synthetic_clip.pt)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``train``, ``eval`` or ``export`` (``--help`` lists every option); returns
-    the exit status (0; 1 with one line for a bad configuration or file)."""
-    from hnr_taichi.cli import exit_status
-
-    return exit_status("hnr-train-clip", run_cli, argv)
+COMMANDS = {"train": TrainConfig, "eval": EvalConfig, "export": ExportConfig}
 
 
-def run_cli(argv: Sequence[str] | None = None) -> Any:
-    """`main`'s work; returns what the subcommand produced (the training or evaluation
-    record, or the exported file's path)."""
-    import tyro
-
+def _work(cfg: TrainConfig | EvalConfig | ExportConfig) -> Any:
+    """`main`'s work: run the subcommand of ``cfg``; returns what it produced (the training or
+    evaluation record, or the exported file's path)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    cfg = tyro.cli(
-        Union[  # noqa: UP007 - Annotated aliases do not support | on every supported Python
-            Annotated[TrainConfig, tyro.conf.subcommand("train")],
-            Annotated[EvalConfig, tyro.conf.subcommand("eval")],
-            Annotated[ExportConfig, tyro.conf.subcommand("export")],
-        ],
-        args=list(argv) if argv is not None else None,
-        description="Train, evaluate or export the synthetic CLIP of hnr_taichi.",
-    )
     if isinstance(cfg, TrainConfig):
         return _cli_train(cfg)
     if isinstance(cfg, EvalConfig):
         return _cli_eval(cfg)
     return _cli_export(cfg)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: ``train``, ``eval`` or ``export`` (``--help`` lists every option); returns
+    the exit status: 0; 2 with one line for a bad value; 1 with one line for a file or
+    checkpoint it cannot use."""
+    from hnr_taichi.cli import run_command
+
+    return run_command(
+        "hnr-train-clip",
+        COMMANDS,
+        _work,
+        argv,
+        description="Train, evaluate or export the synthetic CLIP of hnr_taichi.",
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover
