@@ -7,7 +7,7 @@ bins :data:`BIN_NAMES`, view and region cosine similarities of HNR, the ``mean_e
 ``nearest_view`` baselines, the no-positional-embedding model and the K ablation),
 :func:`adapt_k` (K' < K nearest features at inference, through
 :meth:`hnr_taichi.model.HNR.with_k_neighbors`) and :func:`plot_png` (the figure). The command
-line is :mod:`hnr_taichi.cli.evaluate`; its docstring describes the protocol.
+line is :mod:`hnr_taichi.cli.eval_hnr`; its docstring describes the protocol.
 """
 
 from __future__ import annotations

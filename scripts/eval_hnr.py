@@ -1,9 +1,9 @@
-"""Evaluate HNR's future-view predictions on held-out houses; a shim over hnr_taichi.cli.evaluate.
+"""Evaluate HNR's future-view predictions on held-out houses; a shim over hnr_taichi.cli.eval_hnr.
 
 python scripts/eval_hnr.py --checkpoint assets/hnr/hnr_small.pt --out runs/hnr_eval
 """
 
-from hnr_taichi.cli.evaluate import main
+from hnr_taichi.cli.eval_hnr import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -9,7 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
-from hnr_taichi.cli.evaluate import BIN_NAMES, EvalConfig, adapt_k, evaluate, main
+from hnr_taichi.cli.eval_hnr import BIN_NAMES, EvalConfig, adapt_k, evaluate, main
 from hnr_taichi.model import HNR, HNRConfig
 
 D = 512

@@ -1,5 +1,5 @@
 """HNR.with_k_neighbors (K' < K nearest features at inference) and the library home of hnr-eval
-(hnr_taichi.hnr_eval, re-exported by the command line hnr_taichi.cli.evaluate)."""
+(hnr_taichi.hnr_eval, re-exported by the command line hnr_taichi.cli.eval_hnr)."""
 
 from __future__ import annotations
 
@@ -82,7 +82,7 @@ def test_with_k_neighbors_refuses_k_outside_1_to_K(k):
 
 def test_cli_module_reexports_the_library():
     from hnr_taichi import hnr_eval
-    from hnr_taichi.cli import evaluate as cli
+    from hnr_taichi.cli import eval_hnr as cli
 
     for name in ("BIN_EDGES", "BIN_NAMES", "EvalConfig", "adapt_k", "evaluate", "plot_png"):
         assert getattr(cli, name) is getattr(hnr_eval, name)

@@ -147,7 +147,7 @@ def test_hnr_eval_figure_has_every_series(tmp_path):
 
 
 def test_hnr_eval_writes_png(tmp_path):
-    from hnr_taichi.cli.evaluate import plot_png
+    from hnr_taichi.cli.eval_hnr import plot_png
 
     result = json.loads(
         json.dumps(

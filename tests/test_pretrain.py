@@ -173,7 +173,7 @@ def test_default_house_seeds_are_disjoint_from_every_held_out_set():
     import json
     from pathlib import Path
 
-    from hnr_taichi.cli.evaluate import EvalConfig
+    from hnr_taichi.cli.eval_hnr import EvalConfig
     from hnr_taichi.pretrain import PretrainConfig
 
     train = set(PretrainConfig().house_seeds())
