@@ -146,11 +146,7 @@ def test_documented_command_lines_parse(tmp_path):
 def test_train_cli_help_lists_config_fields(capsys):
     from vln_policy.cli import train
 
-    try:  # an argparse main exits, a hnr_taichi.cli one returns the status
-        code = train.main(["policy", "--help"])
-    except SystemExit as exc:
-        code = exc.code
-    assert code == 0
+    assert train.main(["policy", "--help"]) == 0
     text = capsys.readouterr().out
     assert "--teacher-start" in text and "--variant" in text
 

@@ -19,7 +19,6 @@ from hnr_taichi.world import (
     parse_up,
     up_rotation,
 )
-from hnr_taichi.world.up_axis import up_argument
 
 SIMPLE_ROOM = assets_dir() / "simple_room.glb"
 PUBLIC_ROOM = Path(__file__).resolve().parents[2] / "shared" / "public-meshes" / "simple_room.glb"
@@ -112,10 +111,8 @@ def test_parse_up_names_and_matrices():
         parse_up("sideways")
     with pytest.raises(ValueError, match="reflection"):
         parse_up("1,0,0,0,1,0,0,0,-1")
-    import argparse
-
-    with pytest.raises(argparse.ArgumentTypeError, match="nine comma-separated"):
-        up_argument("1,2,3")
+    with pytest.raises(ValueError, match="nine comma-separated"):
+        parse_up("1,2,3")
 
 
 # ---------------------------------------------------------------------------------- loading

@@ -28,7 +28,6 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import logging
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -48,7 +47,6 @@ __all__ = [
     "no_floor_message",
     "parse_up",
     "rotate_mesh",
-    "up_argument",
     "up_label",
     "up_rotation",
 ]
@@ -185,14 +183,6 @@ def parse_up(text: str) -> str | np.ndarray:
         f"--up: expected one of {', '.join(UP_AXES)} or nine comma-separated numbers (a "
         f"rotation, row by row), got {text!r}"
     )
-
-
-def up_argument(text: str) -> str | np.ndarray:
-    """:func:`parse_up` as an argparse ``type`` (its message becomes argparse's error)."""
-    try:
-        return parse_up(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("--up: ")) from None
 
 
 def rotate_mesh(mesh: MeshData, rotation: Any) -> MeshData:
