@@ -13,12 +13,13 @@ backward 7-8 ms, against 12 and 16 ms for the landed kernels):
 - The forward takes the samples' ray indices and finds each ray's range itself (a galloping
   search from the range a uniform split would give: two reads when the rays have equal
   lengths; no torch pre-pass), and proves the packing while it reads the samples.
+- The exps ``exp(-sigma_i delta_i)`` are computed before the kernel by torch's vectorised
+  exp, straight into the transmittance buffer (libm's scalar expf, called per sample in the
+  kernel, took about 40 % of the forward, and inside the scan it made the running sums
+  spill on every sample); they may differ from libm's in the last place.
 - Per chunk of 256 samples of a ray: a load-only check loop (LLVM vectorises it; one error
-  flag per ray, one atomic only when a check failed), a loop of the exps alone (written to
-  the transmittance buffer: a libm call inside the scan made its running sums spill on
-  every sample), then the scan with its loads before its stores (every store makes the
-  following ndarray loads reload their addresses). The arithmetic is the landed kernel's,
-  operation for operation, so outputs are bitwise the same.
+  flag per ray, one atomic only when a check failed), then the scan with its loads before
+  its stores (every store makes the following ndarray loads reload their addresses).
 - autograd passes None for outputs that get no gradient (``set_materialize_grads(False)``);
   the backward kernel is compiled per set of present upstream gradients and of needed input
   gradients, and reads and writes only those. The present per-ray gradients travel as one
@@ -40,7 +41,7 @@ from ._runtime import ensure_init
 _TI_DTYPES = {torch.float32: ti.f32, torch.float64: ti.f64}
 _TI_INDEX = {torch.int32: ti.i32, torch.int64: ti.i64}
 _MAX_STATIC_CHANNELS = 8  # channel loops up to this size are unrolled
-_CHUNK = 256  # samples per exp pass: the exps and the scan's reads stay in L1
+_CHUNK = 256  # samples per check pass: the checks' and the scan's reads stay in L1
 
 # error bits written by the forward kernel to ints[0]
 _ERR_SIGMA, _ERR_DELTA, _ERR_RAYS = 1, 2, 4
@@ -168,11 +169,9 @@ def _fwd_kernel(dtype: torch.dtype, n_static: int, index_dtype: torch.dtype | No
                         other |= ray_indices[i] ^ ti.cast(r, it)
                 if other != 0:
                     bad |= _ERR_RAYS
-                # pass 1: the exps, nothing carried (a libm call in the scan spills its sums)
-                for i in range(c0, c1):
-                    trans[i] = ti.exp(-sigmas[i] * deltas[i])
-                # pass 2: the scan, T_{i+1} = T_i exp(-sigma_i delta_i); loads before stores
-                # (each store makes the following loads reload their array's address)
+                # the scan (the exps are in trans already), T_{i+1} = T_i exp(-sigma_i delta_i);
+                # loads before stores (each store makes the following loads reload their
+                # array's address)
                 for i in range(c0, c1):
                     e = trans[i]
                     v = ti.Vector.zero(dt, ns)
@@ -336,6 +335,9 @@ class _CompositeFunction(torch.autograd.Function):
             fwd = _fwd_kernel(dtype, n_static, index_dtype, has_t)
             ri = ints if ray_indices is None else ray_indices
             v = val.view(-1) if n_static else val
+            # the exps exp(-sigma delta), in torch: vectorised (libm's scalar expf
+            # called per sample in the kernel took about 40 % of the forward)
+            torch.mul(sig, deltas, out=trans).neg_().exp_()
             fwd(sig, v, deltas, t, ri, n_per, ints, weights, trans, out_values, opacity, depth)
             code = int(ints[0])
             if code:
