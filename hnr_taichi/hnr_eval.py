@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.model import HNR, HNRConfig
 from hnr_taichi.provenance import git_revision, read_versions
@@ -64,8 +64,7 @@ class EvalConfig:
     threads: int = 0  # torch threads (0: leave torch's default)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.checkpoint, str) or not self.checkpoint:
-            raise ValueError(f"checkpoint: expected a path, got {self.checkpoint!r}")
+        checks.text("checkpoint", self.checkpoint, what="a path", wrong_type=ValueError)
         for name, minimum in (
             ("n_houses", 1),
             ("n_rooms", 1),
@@ -78,12 +77,12 @@ class EvalConfig:
             ("seed", 0),
             ("threads", 0),
         ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
+            value = checks.integer(
+                name, getattr(self, name), minimum=minimum, wrong_type=ValueError
+            )
+            object.__setattr__(self, name, value)
         for k in self.k_values:
-            if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 64:
-                raise ValueError(f"k_values: expected ints in [1, 64], got {self.k_values!r}")
+            checks.integer("k_values", k, minimum=1, maximum=64, wrong_type=ValueError)
         for item in self.k_checkpoints:
             _parse_k_checkpoint(item)
         if not 0 < self.min_move < self.max_move:
@@ -222,6 +221,12 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
         raise ValueError(
             f"clip: {clip_spec!r} has D = {encoder.embed_dim}, the checkpoint's model "
             f"D = {model.cfg.feature_dim}"
+        )
+    if tuple(encoder.grid_size) != (model.cfg.grid_size, model.cfg.grid_size):
+        gh, gw = encoder.grid_size
+        raise ValueError(
+            f"clip: {clip_spec!r} has a {gh} x {gw} grid of region features, the checkpoint's "
+            f"model predicts {model.cfg.grid_size} x {model.cfg.grid_size} regions per view"
         )
     stats = ckpt.state.get("stats") or {}
     mean_view = stats.get("mean_view_embedding")

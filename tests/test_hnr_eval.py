@@ -104,3 +104,19 @@ def test_adapt_k_equals_missing_neighbours(k):
     with pytest.raises(ValueError, match="k"):
         adapt_k(model, big + 1)
     assert dataclasses.replace(small.cfg, k_neighbors=big) == model.cfg
+
+
+def test_eval_refuses_a_clip_whose_grid_is_not_the_models(tmp_path):
+    from helpers import tiny_clip_config
+
+    from hnr_taichi.clip import random_clip, save_clip
+
+    ckpt = tmp_path / "hnr.pt"
+    _save(ckpt)  # the small model predicts 7 x 7 regions per view
+    loaded = random_clip(tiny_clip_config(), seed=0)  # a 2 x 2 grid of region features
+    clip = save_clip(tmp_path / "clip.pt", loaded.model, loaded.config)
+    cfg = EvalConfig(
+        checkpoint=str(ckpt), out=str(tmp_path / "eval"), **{**TINY, "clip": str(clip)}
+    )
+    with pytest.raises(ValueError, match="2 x 2 grid of region features.*7 x 7 regions"):
+        evaluate(cfg)
