@@ -108,7 +108,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud, lift_features
 from hnr_taichi.files import atomic_open, atomic_write_json, file_sha256, remove_stale_temporaries
 from hnr_taichi.provenance import git_revision, read_versions
@@ -176,30 +176,36 @@ class AtlasConfig:
     rgbd_resolution: int = 16  # side of the L_rgbd targets (a divisor of resolution)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.clip, str) or not self.clip.strip():
-            raise ValueError(f"clip: expected a non-empty CLIP weights spec, got {self.clip!r}")
-        if isinstance(self.clip_seed, bool) or not isinstance(self.clip_seed, int):
-            raise ValueError(f"clip_seed: expected an int, got {self.clip_seed!r}")
-        s = self.spacing
-        if (
-            isinstance(s, bool)
-            or not isinstance(s, (int, float))
-            or not math.isfinite(s)
-            or not 0.05 <= s <= 10.0
-        ):
-            raise ValueError(
-                f"spacing: expected metres between lattice points in [0.05, 10], got {s!r}"
-            )
-        n = self.n_headings
-        if isinstance(n, bool) or not isinstance(n, int) or n < 24 or n % 24:
-            raise ValueError(
-                "n_headings: expected a positive multiple of 24 (so the agent's 15-degree "
-                f"headings and the panorama's 30-degree views are directions), got {n!r}"
-            )
-        for name, minimum in (("resolution", 1), ("rgb_points_per_side", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-                raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
+        checks.text(
+            "clip",
+            self.clip,
+            strip=True,
+            what="a non-empty CLIP weights spec",
+            wrong_type=ValueError,
+        )
+        clip_seed = checks.integer("clip_seed", self.clip_seed, wrong_type=ValueError)
+        object.__setattr__(self, "clip_seed", clip_seed)
+        checks.number(
+            "spacing",
+            self.spacing,
+            minimum=0.05,
+            maximum=10.0,
+            what="metres between lattice points in [0.05, 10]",
+            wrong_type=ValueError,
+        )
+        multiple_of_24 = (
+            "a positive multiple of 24 (so the agent's 15-degree headings and the panorama's "
+            "30-degree views are directions)"
+        )
+        n = checks.integer(
+            "n_headings", self.n_headings, minimum=24, what=multiple_of_24, wrong_type=ValueError
+        )
+        if n % 24:
+            raise ValueError(f"n_headings: expected {multiple_of_24}, got {n!r}")
+        object.__setattr__(self, "n_headings", n)
+        for name in ("resolution", "rgb_points_per_side"):
+            v = checks.integer(name, getattr(self, name), minimum=1, wrong_type=ValueError)
+            object.__setattr__(self, name, v)
         if not isinstance(self.stores, (tuple, list)) or not self.stores:
             raise ValueError(
                 f"stores: expected a non-empty subset of {STORES}, got {self.stores!r}"
@@ -211,14 +217,14 @@ class AtlasConfig:
             raise ValueError(f"stores: expected no repeated names, got {list(self.stores)}")
         # a canonical order, so the same set of stores is the same config
         object.__setattr__(self, "stores", tuple(x for x in STORES if x in self.stores))
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"dtype: expected one of {_DTYPES}, got {self.dtype!r}")
-        r = self.rgbd_resolution
-        if isinstance(r, bool) or not isinstance(r, int) or r < 1 or self.resolution % r:
-            raise ValueError(
-                f"rgbd_resolution: expected a positive divisor of resolution = "
-                f"{self.resolution}, got {r!r}"
-            )
+        checks.one_of("dtype", self.dtype, _DTYPES)
+        divisor = f"a positive divisor of resolution = {self.resolution}"
+        r = checks.integer(
+            "rgbd_resolution", self.rgbd_resolution, minimum=1, what=divisor, wrong_type=ValueError
+        )
+        if self.resolution % r:
+            raise ValueError(f"rgbd_resolution: expected {divisor}, got {r!r}")
+        object.__setattr__(self, "rgbd_resolution", r)
 
     @property
     def rgb_stride(self) -> int:
@@ -257,10 +263,13 @@ class AtlasHouse:
     up: str = "auto"  # a mesh file's up axis (World.from_file's ``up``: auto, z, y, -y, ...)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.up, str) or not self.up.strip():
-            raise ValueError(
-                f"up: expected an axis name such as 'auto', 'z' or 'y', got {self.up!r}"
-            )
+        checks.text(
+            "up",
+            self.up,
+            strip=True,
+            what="an axis name such as 'auto', 'z' or 'y'",
+            wrong_type=ValueError,
+        )
         if self.up != "auto" and (self.path is None or str(self.path).endswith(".json")):
             raise ValueError(
                 f"up: only a mesh file's up axis can be given, got up={self.up!r} for {self})"
@@ -271,13 +280,10 @@ class AtlasHouse:
                 f"path={self.path!r}"
             )
         if self.seed is not None:
-            if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
-                raise ValueError(f"seed: expected an int, got {self.seed!r}")
-            object.__setattr__(self, "seed", int(self.seed))
-            n = self.n_rooms
-            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 2 <= n <= 8:
-                raise ValueError(f"n_rooms: expected an int from 2 to 8, got {n!r}")
-            object.__setattr__(self, "n_rooms", int(n))
+            seed = checks.integer("seed", self.seed, wrong_type=ValueError)
+            object.__setattr__(self, "seed", seed)
+            n = checks.integer("n_rooms", self.n_rooms, minimum=2, maximum=8, wrong_type=ValueError)
+            object.__setattr__(self, "n_rooms", n)
         else:
             if not isinstance(self.path, (str, os.PathLike)) or not str(self.path):
                 raise ValueError(f"path: expected a house file path, got {self.path!r}")
@@ -864,11 +870,7 @@ class HouseAtlas:
         return (hi + per_view * np.arange(geometry.N_VIEWS)) % self.n_headings
 
     def _check_index(self, value: Any, n: int, name: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise TypeError(f"{name}: expected an int, got {value!r}")
-        if not 0 <= int(value) < n:
-            raise ValueError(f"{name}: expected an index in [0, {n}), got {value}")
-        return int(value)
+        return checks.integer(name, value, minimum=0, maximum=n - 1, what=f"an index in [0, {n})")
 
     def _get(self, name: str, index: int, directions: np.ndarray) -> torch.Tensor | None:
         arr = self._arrays.get(name)
@@ -956,8 +958,7 @@ def snap_statistics(atlas: HouseAtlas, n_samples: int = 2000, seed: int = 0) -> 
         ``{"n_samples", "position_error_m": {"mean", "p95", "max"}, "within_half_diagonal"
         (fraction within spacing * sqrt(2) / 2), "heading_error_deg": {"mean", "max"}}``.
     """
-    if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 1:
-        raise ValueError(f"n_samples: expected an int >= 1, got {n_samples!r}")
+    n_samples = checks.integer("n_samples", n_samples, minimum=1, wrong_type=ValueError)
     rng = np.random.default_rng([int(seed), 4099])
     pos = atlas.world.sample_navigable_point(rng, n_samples)
     heading = rng.uniform(-math.pi, math.pi, n_samples)
@@ -1211,10 +1212,8 @@ def build_house_atlas(
     house = _as_house(house)
     if not isinstance(cfg, AtlasConfig):
         raise TypeError(f"cfg: expected an AtlasConfig, got {type(cfg).__name__}")
-    if on_stale not in _ON_STALE:
-        raise ValueError(f"on_stale: expected one of {_ON_STALE}, got {on_stale!r}")
-    if isinstance(snap_samples, bool) or not isinstance(snap_samples, int) or snap_samples < 0:
-        raise ValueError(f"snap_samples: expected an int >= 0, got {snap_samples!r}")
+    checks.one_of("on_stale", on_stale, _ON_STALE)
+    snap_samples = checks.integer("snap_samples", snap_samples, minimum=0, wrong_type=ValueError)
     world = house.build_world() if world is None else world
     encoder = _load_encoder(cfg.clip, cfg.clip_seed) if encoder is None else encoder
     _check_encoder(encoder, cfg)
@@ -1415,12 +1414,9 @@ def build_atlas(
     dup = sorted({k for k in keys if keys.count(k) > 1})
     if dup:
         raise ValueError(f"houses: expected distinct houses, got {dup} more than once")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
-    if on_stale not in _ON_STALE:
-        raise ValueError(f"on_stale: expected one of {_ON_STALE}, got {on_stale!r}")
-    if isinstance(snap_samples, bool) or not isinstance(snap_samples, int) or snap_samples < 0:
-        raise ValueError(f"snap_samples: expected an int >= 0, got {snap_samples!r}")
+    workers = checks.integer("workers", workers, minimum=1, wrong_type=ValueError)
+    checks.one_of("on_stale", on_stale, _ON_STALE)
+    snap_samples = checks.integer("snap_samples", snap_samples, minimum=0, wrong_type=ValueError)
     out = Path(out_dir)
     workers = min(workers, len(items))
     results: dict[str, HouseBuildResult] = {}

@@ -21,7 +21,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 
 from .files import atomic_open
 
@@ -198,8 +198,7 @@ class FeatureCloud:
         cls, dim: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
     ) -> FeatureCloud:
         """A cloud with no points and feature dimension ``dim``."""
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim <= 0:
-            raise ValueError(f"dim: expected a positive int, got {dim!r}")
+        dim = checks.integer("dim", dim, minimum=1, wrong_type=ValueError)
         z = torch.zeros(0, dtype=dtype, device=device)
         return cls(
             torch.zeros(0, dim, dtype=dtype, device=device),
@@ -422,8 +421,7 @@ class RGBPointCloud:
             poses: ``[n_views, 4, 4]`` camera-to-world.
             stride: pixel stride, an int >= 1.
         """
-        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-            raise ValueError(f"stride: expected an int >= 1, got {stride!r}")
+        stride = checks.integer("stride", stride, minimum=1, wrong_type=ValueError)
         rgb = np.asarray(rgb)
         depth = np.asarray(depth, np.float32)
         _check_rgbd(rgb, depth)

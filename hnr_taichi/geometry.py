@@ -26,6 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from hnr_taichi import checks
+
 __all__ = [
     "CAMERA_HEIGHT",
     "DEPTH_MAX",
@@ -103,14 +105,6 @@ def wrap_angle(angle: Any) -> Any:
     return float(wrapped) if wrapped.ndim == 0 else wrapped
 
 
-def _check_positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name}: expected a positive int, got {value!r}")
-    if value <= 0:
-        raise ValueError(f"{name}: expected a positive int, got {value}")
-    return int(value)
-
-
 def _check_hfov(hfov_deg: Any) -> float:
     try:
         h = float(hfov_deg)
@@ -134,8 +128,8 @@ def intrinsics_from_hfov(
     ``fx = fy = (width / 2) / tan(hfov / 2)``, principal point at the image centre
     ``(width / 2, height / 2)`` (pixel centres sit at half-integers).
     """
-    width = _check_positive_int(width, "width")
-    height = width if height is None else _check_positive_int(height, "height")
+    width = checks.integer("width", width, minimum=1)
+    height = width if height is None else checks.integer("height", height, minimum=1)
     h = _check_hfov(hfov_deg)
     f = (width / 2.0) / math.tan(math.radians(h) / 2.0)
     return torch.tensor(
@@ -152,8 +146,8 @@ def ray_directions_camera(
     ``t`` along them is the z-depth. For a coarse ``height x width`` region grid with the same
     field of view these are the rays through the region centres.
     """
-    height = _check_positive_int(height, "height")
-    width = _check_positive_int(width, "width")
+    height = checks.integer("height", height, minimum=1)
+    width = checks.integer("width", width, minimum=1)
     k = intrinsics_from_hfov(width, height, hfov_deg)
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     u = torch.arange(width, dtype=torch.float64) + 0.5
@@ -197,7 +191,7 @@ def camera_to_world(position: Any, yaw: Any, pitch: Any = 0.0) -> torch.Tensor:
 
 def panorama_yaws(heading: Any, n_views: int = N_VIEWS) -> torch.Tensor:
     """Yaws ``[..., n_views]`` of the panorama views: ``heading + k * 2 pi / n_views``."""
-    n_views = _check_positive_int(n_views, "n_views")
+    n_views = checks.integer("n_views", n_views, minimum=1)
     h = _as_float_tensor(heading, "heading")
     _check_finite(h, "heading")
     k = torch.arange(n_views, dtype=h.dtype, device=h.device)
@@ -300,8 +294,8 @@ def downsize_depth(
     valid pixels gets 0 (no return).
     """
     d = _as_float_tensor(depth, "depth")
-    out_height = _check_positive_int(out_height, "out_height")
-    out_width = _check_positive_int(out_width, "out_width")
+    out_height = checks.integer("out_height", out_height, minimum=1)
+    out_width = checks.integer("out_width", out_width, minimum=1)
     if d.dim() < 2:
         raise ValueError(f"depth: expected shape [..., H, W], got {list(d.shape)}")
     h, w = d.shape[-2:]
@@ -348,9 +342,7 @@ def world_to_habitat_position(position: Any) -> torch.Tensor:
 
 
 def _quat_order(order: str) -> str:
-    if order not in ("xyzw", "wxyz"):
-        raise ValueError(f"order: expected 'xyzw' or 'wxyz', got {order!r}")
-    return order
+    return checks.one_of("order", order, ("xyzw", "wxyz"))
 
 
 def habitat_quaternion_to_yaw(rotation: Any, order: str = "xyzw") -> torch.Tensor:

@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import time
 from collections.abc import Callable
@@ -46,6 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import checks
 from .checkpoint import load_checkpoint
 from .feature_cloud import FeatureCloud, RGBPointCloud
 from .files import file_sha256, remove_stale_temporaries, trim_jsonl
@@ -114,12 +114,9 @@ class PretrainConfig:
     tensorboard: bool = True  # also write the log as TensorBoard events (run_dir/tensorboard)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.run_dir, str) or not self.run_dir:
-            raise ValueError(f"run_dir: expected a non-empty path, got {self.run_dir!r}")
-        if not isinstance(self.clip, str) or not self.clip:
-            raise ValueError(f"clip: expected a non-empty weights spec, got {self.clip!r}")
-        if self.model not in _MODEL_PRESETS:
-            raise ValueError(f"model: expected one of {_MODEL_PRESETS}, got {self.model!r}")
+        checks.text("run_dir", self.run_dir, what="a non-empty path", wrong_type=ValueError)
+        checks.text("clip", self.clip, what="a non-empty weights spec", wrong_type=ValueError)
+        checks.one_of("model", self.model, _MODEL_PRESETS)
         ints = {
             "k_neighbors": 1,
             "n_houses": 1,
@@ -136,34 +133,23 @@ class PretrainConfig:
             "checkpoint_every": 1,
             "threads": 0,
         }
+        ints.update(clip_seed=0, train_seed=0, seed=0)
         for name, minimum in ints.items():
+            value = checks.integer(
+                name, getattr(self, name), minimum=minimum, wrong_type=ValueError
+            )
+            object.__setattr__(self, name, value)
+        for name in ("n_samples", "max_samples_per_ray", "densest_per_ray"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
-        for name in ("clip_seed", "train_seed", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name}: expected an int >= 0, got {value!r}")
-        if self.n_samples is not None and (
-            isinstance(self.n_samples, bool)
-            or not isinstance(self.n_samples, int)
-            or self.n_samples < 1
-        ):
-            raise ValueError(f"n_samples: expected None or an int >= 1, got {self.n_samples!r}")
-        for name in ("max_samples_per_ray", "densest_per_ray"):
-            value = getattr(self, name)
-            if value is not None and (
-                isinstance(value, bool) or not isinstance(value, int) or value < 1
-            ):
-                raise ValueError(f"{name}: expected None or an int >= 1, got {value!r}")
+            if value is not None:
+                value = checks.integer(
+                    name, value, minimum=1, what="None or an int >= 1", wrong_type=ValueError
+                )
+                object.__setattr__(self, name, value)
         for name in ("node_spacing", "min_move", "max_move", "lr"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: expected a positive number, got {value!r}")
+            checks.number(name, getattr(self, name), above=0, wrong_type=ValueError)
         for name in ("weight_decay", "grad_clip"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name}: expected a number >= 0, got {value!r}")
+            checks.number(name, getattr(self, name), minimum=0, wrong_type=ValueError)
         if self.max_move <= self.min_move:
             raise ValueError(
                 f"max_move: expected more than min_move = {self.min_move}, got {self.max_move}"
@@ -173,14 +159,16 @@ class PretrainConfig:
                 f"rgbd_resolution: expected a divisor of render_resolution = "
                 f"{self.render_resolution}, got {self.rgbd_resolution}"
             )
-        if self.time_budget_min is not None and not (
-            isinstance(self.time_budget_min, (int, float)) and self.time_budget_min > 0
-        ):
-            raise ValueError(
-                f"time_budget_min: expected None or minutes > 0, got {self.time_budget_min!r}"
+        if self.time_budget_min is not None:
+            checks.number(
+                "time_budget_min",
+                self.time_budget_min,
+                above=0,
+                finite=False,
+                what="None or minutes > 0",
+                wrong_type=ValueError,
             )
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision: expected 'fp32' or 'bf16', got {self.precision!r}")
+        checks.one_of("precision", self.precision, ("fp32", "bf16"))
 
     def model_config(self) -> HNRConfig:
         """The :class:`HNRConfig` this run trains."""

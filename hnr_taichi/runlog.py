@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from . import checks
+
 __all__ = [
     "SCHEMAS",
     "LogSchema",
@@ -344,8 +346,7 @@ def jsonl_to_tensorboard(
     run = path.parent
     records = read_log(path)
     if isinstance(schema, str):
-        if schema not in SCHEMAS:
-            raise ValueError(f"schema: expected one of {sorted(SCHEMAS)}, got {schema!r}")
+        checks.one_of("schema", schema, sorted(SCHEMAS))
         schema = SCHEMAS[schema]
     schema = schema or detect_schema(records)
     kept, _ = clean_records(records, schema)

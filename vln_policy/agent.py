@@ -46,7 +46,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud
 from hnr_taichi.geometry import N_VIEWS, VIEW_STEP
 from hnr_taichi.world import Action, World
@@ -132,69 +132,56 @@ class AgentConfig:
     # is encoded with the current view facing it (False: the rendered panorama only)
 
     def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
-        if self.target not in TARGETS:
-            raise ValueError(f"target: expected one of {TARGETS}, got {self.target!r}")
-        if self.waypoint_source not in WAYPOINT_SOURCES:
-            raise ValueError(
-                f"waypoint_source: expected one of {WAYPOINT_SOURCES}, got {self.waypoint_source!r}"
-            )
-        if isinstance(self.no_stop_decisions, bool) or not isinstance(self.no_stop_decisions, int):
-            raise ValueError(
-                f"no_stop_decisions: expected an int >= 0, got {self.no_stop_decisions!r}"
-            )
-        if self.no_stop_decisions < 0:
-            raise ValueError(
-                f"no_stop_decisions: expected an int >= 0, got {self.no_stop_decisions!r}"
-            )
-        for name in ("max_decisions", "max_candidates", "max_lookahead", "gt_resolution"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
-        for name, least in (
-            ("lookahead_depth_resolution", 1),
-            ("waypoint_depth_size", 32),
-            ("rgb_points_per_side", 1),
+        checks.one_of("variant", self.variant, VARIANTS)
+        checks.one_of("target", self.target, TARGETS)
+        checks.one_of("waypoint_source", self.waypoint_source, WAYPOINT_SOURCES)
+        shipped_predictor = (
+            " (the shipped predictor, trained on 112 x 112 depth, finds no waypoint in a"
+            " 16 x 16 map)"
+        )
+        for name, least, why in (
+            ("no_stop_decisions", 0, ""),
+            ("max_decisions", 1, ""),
+            ("max_candidates", 1, ""),
+            ("max_lookahead", 1, ""),
+            ("gt_resolution", 1, ""),
+            ("lookahead_depth_resolution", 1, ""),
+            ("waypoint_depth_size", 32, shipped_predictor),
+            ("rgb_points_per_side", 1, ""),
         ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < least:
-                why = (
-                    " (the shipped predictor, trained on 112 x 112 depth, finds no waypoint in a"
-                    " 16 x 16 map)"
-                    if name == "waypoint_depth_size"
-                    else ""
-                )
-                raise ValueError(f"{name}: expected an int >= {least}, got {v!r}{why}")
+            v = checks.integer(
+                name,
+                getattr(self, name),
+                minimum=least,
+                what=f"an int >= {least}{why}",
+                wrong_type=ValueError,
+            )
+            object.__setattr__(self, name, v)
         for name in ("waypoint_threshold", "lookahead_threshold", "stop_distance"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+            checks.number(name, getattr(self, name), wrong_type=ValueError)
         for name in (
             "branch_max",
             "lookahead_beyond_candidate",
             "teacher_stop_when_no_closer",
             "candidate_keeps_current_view",
         ):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
-        if self.stop_against not in STOP_AGAINST:
-            raise ValueError(
-                f"stop_against: expected one of {STOP_AGAINST}, got {self.stop_against!r}"
+            checks.flag(name, getattr(self, name))
+        checks.one_of("stop_against", self.stop_against, STOP_AGAINST)
+        checks.number(
+            "lookahead_max_turn_deg",
+            self.lookahead_max_turn_deg,
+            above=0,
+            maximum=180,
+            what="degrees in (0, 180]",
+            wrong_type=ValueError,
+        )
+        checks.number("success_distance", self.success_distance, above=0, wrong_type=ValueError)
+        checks.number("match_weight", self.match_weight, minimum=0, wrong_type=ValueError)
+        if self.hnr_samples is not None:
+            hnr_samples = checks.integer(
+                "hnr_samples", self.hnr_samples, what="None or an int", wrong_type=ValueError
             )
-        t = self.lookahead_max_turn_deg
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= 180:
-            raise ValueError(f"lookahead_max_turn_deg: expected degrees in (0, 180], got {t!r}")
-        d = self.success_distance
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d < math.inf:
-            raise ValueError(f"success_distance: expected a finite number > 0, got {d!r}")
-        w = self.match_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w < math.inf:
-            raise ValueError(f"match_weight: expected a finite number >= 0, got {w!r}")
-        if self.hnr_samples is not None and (
-            isinstance(self.hnr_samples, bool) or not isinstance(self.hnr_samples, int)
-        ):
-            raise ValueError(f"hnr_samples: expected None or an int, got {self.hnr_samples!r}")
+            object.__setattr__(self, "hnr_samples", hnr_samples)
 
 
 @dataclass

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from hnr_taichi import checks
 from hnr_taichi.geometry import wrap_angle
 from hnr_taichi.world import Action, Agent, World
 from vln_policy import metrics as vm
@@ -76,20 +77,15 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         for name in ("max_steps", "resolution", "controller_max_actions"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f"{name}: expected a positive int, got {v!r}")
+            v = checks.integer(name, getattr(self, name), minimum=1, wrong_type=ValueError)
+            object.__setattr__(self, name, v)
         for name in ("forward_step", "turn_angle_deg", "success_distance"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
-        if not isinstance(self.render, bool):
-            raise TypeError(f"render: expected a bool, got {self.render!r}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller: expected one of {CONTROLLERS}, got {self.controller!r}")
-        tol = self.controller_tolerance
-        if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
-            raise ValueError(f"controller_tolerance: expected a finite number > 0, got {tol!r}")
+            checks.number(name, getattr(self, name), above=0, wrong_type=ValueError)
+        checks.flag("render", self.render)
+        checks.one_of("controller", self.controller, CONTROLLERS)
+        checks.number(
+            "controller_tolerance", self.controller_tolerance, above=0, wrong_type=ValueError
+        )
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,8 @@ from typing import Any
 import numpy as np
 from scipy.sparse.csgraph import csgraph_from_dense, dijkstra
 
+from hnr_taichi import checks
+
 logger = logging.getLogger(__name__)
 
 
@@ -59,9 +61,13 @@ class TopoMapConfig:
     merge_radius: float = 0.5  # a new node within this distance (m) of a node merges into it
 
     def __post_init__(self) -> None:
-        r = self.merge_radius
-        if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r < 0:
-            raise ValueError(f"merge_radius: expected a finite number >= 0 (metres), got {r!r}")
+        checks.number(
+            "merge_radius",
+            self.merge_radius,
+            minimum=0,
+            what="a finite number >= 0 (metres)",
+            wrong_type=ValueError,
+        )
 
 
 @dataclass(frozen=True)
@@ -144,11 +150,8 @@ class TopologicalMap:
         return sorted((a, b) for a, nbrs in enumerate(self._adj) for b in nbrs if a < b)
 
     def _check_node(self, node: int, name: str = "node") -> int:
-        if isinstance(node, bool) or not isinstance(node, (int, np.integer)):
-            raise TypeError(f"{name}: expected an int node id, got {type(node).__name__}")
-        if not 0 <= node < self.n_nodes:
-            raise ValueError(f"{name}: expected a node id in [0, {self.n_nodes}), got {node}")
-        return int(node)
+        n = self.n_nodes
+        return checks.integer(name, node, minimum=0, maximum=n - 1, what=f"a node id in [0, {n})")
 
     def kind(self, node: int) -> NodeKind:
         """The kind of ``node``."""

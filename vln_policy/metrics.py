@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hnr_taichi import checks
+
 logger = logging.getLogger(__name__)
 
 SUCCESS_DISTANCE = 3.0
@@ -76,9 +78,7 @@ def _as_point(name: str, point: object) -> np.ndarray:
 
 
 def _check_radius(radius: float) -> float:
-    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
-        raise ValueError(f"success_distance: expected a finite number > 0, got {radius!r}")
-    return float(radius)
+    return checks.number("success_distance", radius, above=0, wrong_type=ValueError)
 
 
 def _geodesic_value(geodesic: Geodesic, a: np.ndarray, b: np.ndarray) -> float:
@@ -255,8 +255,7 @@ class EpisodeMetrics:
     sdtw: float  # success-weighted nDTW in [0, 1]
 
     def __post_init__(self) -> None:
-        if not isinstance(self.episode_id, str):
-            raise TypeError(f"episode_id: expected str, got {type(self.episode_id).__name__}")
+        checks.text("episode_id", self.episode_id, empty=True)
         for name in METRIC_NAMES:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -284,10 +283,8 @@ class EpisodeFailure:
     reason: str  # human-readable cause, e.g. "goal unreachable from start"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.episode_id, str):
-            raise TypeError(f"episode_id: expected str, got {type(self.episode_id).__name__}")
-        if not isinstance(self.reason, str) or not self.reason:
-            raise ValueError(f"reason: expected a non-empty str, got {self.reason!r}")
+        checks.text("episode_id", self.episode_id, empty=True)
+        checks.text("reason", self.reason, wrong_type=ValueError)
 
 
 def episode_metrics(
@@ -391,10 +388,7 @@ class MetricsSummary:
                 f"n_episodes: expected n_valid + len(excluded) = "
                 f"{self.n_valid + len(self.excluded)}, got {self.n_episodes}"
             )
-        if self.bootstrap_unit not in BOOTSTRAP_UNITS:
-            raise ValueError(
-                f"bootstrap_unit: expected one of {BOOTSTRAP_UNITS}, got {self.bootstrap_unit!r}"
-            )
+        checks.one_of("bootstrap_unit", self.bootstrap_unit, BOOTSTRAP_UNITS)
         if (self.bootstrap_unit == "path") != (self.n_paths is not None):
             raise ValueError(
                 f"n_paths: expected a count exactly when bootstrap_unit is 'path', got "
@@ -454,10 +448,8 @@ def bootstrap_ci(
         raise ValueError(f"values: expected shape [n_episodes >= 1, n_metrics], got {v.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError("values: expected finite values, got inf or NaN")
-    if not (isinstance(n_bootstrap, int) and n_bootstrap >= 1):
-        raise ValueError(f"n_bootstrap: expected an int >= 1, got {n_bootstrap!r}")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence: expected a value in (0, 1), got {confidence!r}")
+    n_bootstrap = checks.integer("n_bootstrap", n_bootstrap, minimum=1, wrong_type=ValueError)
+    checks.number("confidence", confidence, above=0, below=1, what="a value in (0, 1)")
     rng = np.random.default_rng(0) if rng is None else rng
     n = v.shape[0]
     if clusters is None:

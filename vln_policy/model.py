@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hnr_taichi import checks
 from hnr_taichi.checkpoint import load_checkpoint, save_checkpoint
 from vln_policy.graph import NodeKind, TopologicalMap
 
@@ -76,11 +77,6 @@ logger = logging.getLogger(__name__)
 POLICY_MODEL_NAME = "vln_policy"
 STOP_TYPE = 3  # node type of the stop token (after NodeKind's 0, 1, 2)
 _N_TYPES = 4
-
-
-def _check_int(name: str, value: object, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")
 
 
 def _check_shape(name: str, t: object, shape: Sequence[int | None], what: str) -> None:
@@ -125,24 +121,23 @@ class PolicyConfig:
             ("instruction_layers", 0),
             ("panorama_layers", 0),
         ):
-            _check_int(name, getattr(self, name), low)
+            value = checks.integer(name, getattr(self, name), minimum=low, wrong_type=ValueError)
+            object.__setattr__(self, name, value)
         if self.hidden_size % self.n_heads:
             raise ValueError(
                 f"n_heads: expected a divisor of hidden_size={self.hidden_size}, got {self.n_heads}"
             )
-        d = self.dropout
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0.0 <= d < 1.0:
-            raise ValueError(f"dropout: expected a number in [0, 1), got {d!r}")
-        s = self.distance_scale
-        if isinstance(s, bool) or not isinstance(s, (int, float)) or not (s > 0 and s < math.inf):
-            raise ValueError(f"distance_scale: expected a finite number > 0 (m), got {s!r}")
-        if self.stop_distances not in ("zero", "current"):
-            raise ValueError(
-                f"stop_distances: expected 'zero' or 'current', got {self.stop_distances!r}"
-            )
+        checks.number("dropout", self.dropout, minimum=0, below=1, wrong_type=ValueError)
+        checks.number(
+            "distance_scale",
+            self.distance_scale,
+            above=0,
+            what="a finite number > 0 (m)",
+            wrong_type=ValueError,
+        )
+        checks.one_of("stop_distances", self.stop_distances, ("zero", "current"))
         for name in ("debug", "match_head"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
+            checks.flag(name, getattr(self, name), wrong_type=ValueError)
 
 
 # ----------------------------------------------------------------------------- inputs

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 from hnr_taichi.geometry import N_VIEWS
 from hnr_taichi.plots import save_figure
 from vln_policy.agent import VARIANTS, DecisionTrace, NavigationModels
@@ -67,14 +67,13 @@ class DecisionPanels:
         predicted_resolution: int = 24,
         success_distance: float = 3.0,
     ) -> None:
-        if variant not in VARIANTS:
-            raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
-        for name, v in (
-            ("view_resolution", view_resolution),
-            ("predicted_resolution", predicted_resolution),
-        ):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 8:
-                raise ValueError(f"{name}: expected an int >= 8, got {v!r}")
+        checks.one_of("variant", variant, VARIANTS)
+        view_resolution = checks.integer(
+            "view_resolution", view_resolution, minimum=8, wrong_type=ValueError
+        )
+        predicted_resolution = checks.integer(
+            "predicted_resolution", predicted_resolution, minimum=8, wrong_type=ValueError
+        )
         if variant == "hnr_lookahead" and models.hnr is None:
             raise ValueError("models.hnr: panels of the 'hnr_lookahead' variant need HNR")
         self.out_dir = Path(out_dir)

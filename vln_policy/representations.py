@@ -39,6 +39,7 @@ from typing import ClassVar, NamedTuple
 
 import torch
 
+from hnr_taichi import checks
 from hnr_taichi.geometry import N_VIEWS, VIEW_STEP, wrap_angle
 from vln_policy.waypoints import WaypointCandidates, WaypointPredictor
 
@@ -278,22 +279,20 @@ class _LookaheadRepresentation(CandidateRepresentation):
             raise TypeError(f"renderer: expected a callable, got {type(renderer).__name__}")
         if not callable(waypoints):
             raise TypeError(f"waypoints: expected a callable, got {type(waypoints).__name__}")
-        if (
-            isinstance(max_lookahead, bool)
-            or not isinstance(max_lookahead, int)
-            or max_lookahead < 1
-        ):
-            raise ValueError(f"max_lookahead: expected an int >= 1, got {max_lookahead!r}")
-        if not (isinstance(exclude_radius, (int, float)) and 0 <= exclude_radius < math.inf):
-            raise ValueError(
-                f"exclude_radius: expected a finite number >= 0, got {exclude_radius!r}"
-            )
-        if not (isinstance(max_turn, (int, float)) and 0 < max_turn <= math.pi + 1e-12):
-            raise ValueError(f"max_turn: expected radians in (0, pi], got {max_turn!r}")
-        if not isinstance(beyond_candidate, bool):
-            raise TypeError(f"beyond_candidate: expected a bool, got {beyond_candidate!r}")
-        if not isinstance(keep_current_view, bool):
-            raise TypeError(f"keep_current_view: expected a bool, got {keep_current_view!r}")
+        max_lookahead = checks.integer(
+            "max_lookahead", max_lookahead, minimum=1, wrong_type=ValueError
+        )
+        checks.number("exclude_radius", exclude_radius, minimum=0, wrong_type=ValueError)
+        checks.number(
+            "max_turn",
+            max_turn,
+            above=0,
+            maximum=math.pi + 1e-12,
+            what="radians in (0, pi]",
+            wrong_type=ValueError,
+        )
+        checks.flag("beyond_candidate", beyond_candidate)
+        checks.flag("keep_current_view", keep_current_view)
         self.keep_current_view = keep_current_view
         self.max_turn = float(max_turn)
         self.beyond_candidate = beyond_candidate

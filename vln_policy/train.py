@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hnr_taichi import checks
 from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.files import atomic_write_json, remove_stale_temporaries, trim_jsonl
 from hnr_taichi.provenance import resume_checkpoint, write_run_files
@@ -130,12 +131,9 @@ class PolicyTrainConfig:
     stop_distances: str = "current"  # STOP's GASA distances: the agent's node's, or "zero"
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller: expected one of {CONTROLLERS}, got {self.controller!r}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
-        if self.target not in ("soft", "hard"):
-            raise ValueError(f"target: expected 'soft' or 'hard', got {self.target!r}")
+        checks.one_of("controller", self.controller, CONTROLLERS)
+        checks.one_of("variant", self.variant, VARIANTS)
+        checks.one_of("target", self.target, ("soft", "hard"))
         for name in (
             "iterations",
             "batch_size",
@@ -148,17 +146,17 @@ class PolicyTrainConfig:
             "ffn_size",
             "checkpoint_every",
         ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+            v = checks.integer(name, getattr(self, name), minimum=1, wrong_type=ValueError)
+            object.__setattr__(self, name, v)
         for name in ("teacher_start", "teacher_end"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name}: expected a probability in [0, 1], got {v!r}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"lr: expected a finite number > 0, got {self.lr!r}")
-        if self.max_minutes is not None and not self.max_minutes > 0:
-            raise ValueError(f"max_minutes: expected None or > 0, got {self.max_minutes!r}")
+            checks.number(
+                name, getattr(self, name), minimum=0, maximum=1, what="a probability in [0, 1]"
+            )
+        checks.number("lr", self.lr, above=0)
+        if self.max_minutes is not None:
+            checks.number(
+                "max_minutes", self.max_minutes, above=0, finite=False, what="None or a number > 0"
+            )
         if self.variant == "hnr_lookahead" and not self.hnr:
             raise ValueError("hnr: the 'hnr_lookahead' variant needs an HNR checkpoint path")
 
@@ -501,9 +499,8 @@ class WaypointTrainConfig:
             "epochs",
             "batch_size",
         ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+            v = checks.integer(name, getattr(self, name), minimum=1, wrong_type=ValueError)
+            object.__setattr__(self, name, v)
         if not self.train_scenes:
             raise ValueError("train_scenes: expected at least one house, got none")
         object.__setattr__(self, "train_scenes", tuple(self.train_scenes))

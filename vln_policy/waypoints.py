@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hnr_taichi import checks
 from hnr_taichi.checkpoint import load_checkpoint, save_checkpoint
 from hnr_taichi.geometry import N_VIEWS
 
@@ -76,19 +77,6 @@ N_DISTANCES = 12
 DISTANCE_STEP = 0.25
 
 
-def _check_int(name: str, value: object, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")
-
-
-def _check_float(name: str, value: object, low: float, inclusive: bool = False) -> None:
-    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
-    ok = ok and (value >= low if inclusive else value > low)
-    if not ok:
-        sign = ">=" if inclusive else ">"
-        raise ValueError(f"{name}: expected a finite number {sign} {low}, got {value!r}")
-
-
 @dataclass(frozen=True)
 class WaypointPredictorConfig:
     """Configuration of a `WaypointPredictor` (the heatmap layout is fixed: 120 x 12)."""
@@ -101,23 +89,22 @@ class WaypointPredictorConfig:
     max_depth: float = 10.0  # depth is clipped to [0, max_depth] and divided by it
 
     def __post_init__(self) -> None:
-        _check_int("hidden_size", self.hidden_size, 1)
-        _check_int("n_layers", self.n_layers, 0)
-        _check_int("n_heads", self.n_heads, 1)
+        for name, low in (("hidden_size", 1), ("n_layers", 0), ("n_heads", 1)):
+            value = checks.integer(name, getattr(self, name), minimum=low, wrong_type=ValueError)
+            object.__setattr__(self, name, value)
         if self.hidden_size % self.n_heads:
             raise ValueError(
                 f"n_heads: expected a divisor of hidden_size={self.hidden_size}, got {self.n_heads}"
             )
-        _check_float("dropout", self.dropout, 0.0, inclusive=True)
-        if self.dropout >= 1.0:
-            raise ValueError(f"dropout: expected a number in [0, 1), got {self.dropout!r}")
+        checks.number("dropout", self.dropout, minimum=0, below=1, wrong_type=ValueError)
         channels = tuple(self.cnn_channels)
         if not channels:
             raise ValueError("cnn_channels: expected at least one stage, got ()")
-        for c in channels:
-            _check_int("cnn_channels", c, 1)
+        channels = tuple(
+            checks.integer("cnn_channels", c, minimum=1, wrong_type=ValueError) for c in channels
+        )
         object.__setattr__(self, "cnn_channels", channels)  # lists (from a checkpoint) -> tuple
-        _check_float("max_depth", self.max_depth, 0.0)
+        checks.number("max_depth", self.max_depth, above=0, wrong_type=ValueError)
 
 
 def angle_bin_radians(n_angles: int = N_ANGLES) -> torch.Tensor:
@@ -329,13 +316,14 @@ def nms_waypoints(
         raise ValueError(
             f"heatmap: expected shape [batch, n_angles, n_distances], got {list(heatmap.shape)}"
         )
-    _check_int("max_candidates", max_candidates, 1)
+    max_candidates = checks.integer(
+        "max_candidates", max_candidates, minimum=1, wrong_type=ValueError
+    )
     for name, value in (("angle_window", angle_window), ("distance_window", distance_window)):
-        _check_int(name, value, 1)
+        checks.integer(name, value, minimum=1, wrong_type=ValueError)
         if value % 2 == 0:
             raise ValueError(f"{name}: expected an odd window width, got {value}")
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)):
-        raise TypeError(f"threshold: expected a number, got {type(threshold).__name__}")
+    checks.number("threshold", threshold, finite=False)
     batch, n_angles, n_dist = heatmap.shape
     device = heatmap.device
     h = heatmap.detach().float().clone()
@@ -477,13 +465,15 @@ def waypoint_targets(
         raise ValueError(
             f"free_distance: expected shape [batch, n_angles], got {list(free_distance.shape)}"
         )
-    _check_float("clearance", clearance, 0.0, inclusive=True)
-    _check_float("min_distance", min_distance, 0.0, inclusive=True)
-    _check_int("peak_window", peak_window, 0)
-    _check_int("max_opening_width", max_opening_width, 1)
-    _check_float("sigma_angle", sigma_angle, 0.0)
-    _check_float("sigma_distance", sigma_distance, 0.0)
-    _check_int("n_distances", n_distances, 1)
+    checks.number("clearance", clearance, minimum=0, wrong_type=ValueError)
+    checks.number("min_distance", min_distance, minimum=0, wrong_type=ValueError)
+    peak_window = checks.integer("peak_window", peak_window, minimum=0, wrong_type=ValueError)
+    max_opening_width = checks.integer(
+        "max_opening_width", max_opening_width, minimum=1, wrong_type=ValueError
+    )
+    checks.number("sigma_angle", sigma_angle, above=0, wrong_type=ValueError)
+    checks.number("sigma_distance", sigma_distance, above=0, wrong_type=ValueError)
+    n_distances = checks.integer("n_distances", n_distances, minimum=1, wrong_type=ValueError)
     batch, n_angles = free_distance.shape
     device = free_distance.device
     max_range = n_distances * DISTANCE_STEP
@@ -570,7 +560,7 @@ def waypoint_recall(
         gt_mask: ``[batch, m]`` bool, real ground-truth directions.
         tolerance_deg: the largest angular error that counts as a hit.
     """
-    _check_float("tolerance_deg", tolerance_deg, 0.0, inclusive=True)
+    checks.number("tolerance_deg", tolerance_deg, minimum=0, wrong_type=ValueError)
     for name, t, ref in (
         ("pred_mask", pred_mask, pred_angles),
         ("gt_mask", gt_mask, gt_angles),

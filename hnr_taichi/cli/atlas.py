@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hnr_taichi import checks
 from hnr_taichi.atlas import (
     AtlasConfig,
     AtlasEntryError,
@@ -64,19 +65,13 @@ class AtlasCommand(AtlasConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not isinstance(self.out, str) or not self.out:
-            raise ValueError(f"out: expected a folder path, got {self.out!r}")
+        checks.text("out", self.out, what="a folder path", wrong_type=ValueError)
         parse_seeds(self.seeds)
-        n = self.n_rooms
-        if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= 8:
-            raise ValueError(f"n_rooms: expected an int from 2 to 8, got {n!r}")
-        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
-            raise ValueError(f"workers: expected an int >= 1, got {self.workers!r}")
-        if self.on_stale not in ("rebuild", "refuse"):
+        checks.integer("n_rooms", self.n_rooms, minimum=2, maximum=8, wrong_type=ValueError)
+        checks.integer("workers", self.workers, minimum=1, wrong_type=ValueError)
+        if self.on_stale not in ("rebuild", "refuse"):  # the message a test pins
             raise ValueError(f"on_stale: expected 'rebuild' or 'refuse', got {self.on_stale!r}")
-        s = self.snap_samples
-        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
-            raise ValueError(f"snap_samples: expected an int >= 0, got {s!r}")
+        checks.integer("snap_samples", self.snap_samples, minimum=0, wrong_type=ValueError)
         if not self.house_list():
             raise ValueError(
                 f"seeds, houses: expected at least one house, got seeds={self.seeds!r} and "

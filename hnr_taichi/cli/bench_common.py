@@ -11,13 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import checks
 from ..files import atomic_write_bytes
-
-
-def check_int(flag: str, value: object, minimum: int) -> None:
-    """Refuse ``value`` unless it is an int >= ``minimum`` (``flag`` names the option)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{flag}: expected an int >= {minimum}, got {value!r}")
 
 
 def comma_list(flag: str, text: str, allowed: tuple[str, ...]) -> list[str]:
@@ -38,9 +33,9 @@ class BenchOptions:
     out: Path = Path("outputs/bench.json")  # JSON file the results go to (written atomically)
 
     def __post_init__(self) -> None:
-        check_int("--threads", self.threads, 1)
+        checks.integer("--threads", self.threads, minimum=1, wrong_type=ValueError)
         if self.repeats is not None:
-            check_int("--repeats", self.repeats, 1)
+            checks.integer("--repeats", self.repeats, minimum=1, wrong_type=ValueError)
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from hnr_taichi import checks
 from hnr_taichi.cli import run_command
 
 from ..files import atomic_write_json
@@ -172,8 +173,7 @@ class DecisionBench(BenchOptions):
         if bad or not dtypes:
             raise ValueError(f"--dtypes: expected a comma list of fp32, bf16, got {self.dtypes!r}")
         for name in ("observed", "candidates", "depth_resolution"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')}: expected an int >= 1")
+            checks.integer(f"--{name.replace('_', '-')}", getattr(self, name), minimum=1)
 
     @property
     def selections(self) -> list[tuple[str, int | None]]:

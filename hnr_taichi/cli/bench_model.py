@@ -37,9 +37,10 @@ import torch
 
 from hnr_taichi.cli import CommandLineError, run_command
 
+from .. import checks
 from ..files import atomic_write_json
 from ..provenance import machine_versions
-from .bench_common import ReportOptions, check_int, comma_list
+from .bench_common import ReportOptions, comma_list
 
 VARIANTS = ("exact", "cap8", "ert", "dense")
 
@@ -148,8 +149,7 @@ def mlp_flops(cfg, n_samples: int, n_points: int) -> float:
 
 def render_kwargs(variant: str, ert_threshold: float, ert_round: int) -> dict[str, Any]:
     """The :meth:`HNR.render` keywords of a sampling variant (``dense`` is a config change)."""
-    if variant not in VARIANTS:
-        raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+    checks.one_of("variant", variant, VARIANTS)
     if variant == "cap8":
         return {"max_samples_per_ray": 8}
     if variant == "ert":
@@ -494,13 +494,15 @@ class ModelBench(ReportOptions):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not 0.0 < self.ert_threshold < 1.0:
-            raise ValueError(
-                f"--ert-threshold: expected a value in (0, 1), got {self.ert_threshold}"
-            )
-        check_int("--ert-round", self.ert_round, 1)
-        check_int("--steps", self.steps, 1)
-        check_int("--candidates", self.candidates, 1)
+        checks.number(
+            "--ert-threshold", self.ert_threshold, above=0, below=1, what="a value in (0, 1)"
+        )
+        for flag, value in (
+            ("--ert-round", self.ert_round),
+            ("--steps", self.steps),
+            ("--candidates", self.candidates),
+        ):
+            checks.integer(flag, value, minimum=1, wrong_type=ValueError)
         if ("trained" in self.config_names) != (self.checkpoint is not None):
             raise ValueError("--checkpoint: expected exactly when --configs lists 'trained'")
         _ = self.dtype_names, self.variant_names  # reading them checks the comma lists

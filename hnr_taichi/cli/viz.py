@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import tyro
 
+from hnr_taichi import checks
 from hnr_taichi.cli import run_command
 
 try:  # open3d needs system libraries (libusb, libgomp, EGL / Vulkan): report what is missing
@@ -88,9 +89,7 @@ class WorldOptions(VizOptions):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        n = self.rooms
-        if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= 8:
-            raise ValueError(f"--rooms: expected an int from 2 to 8, got {n!r}")
+        checks.integer("--rooms", self.rooms, minimum=2, maximum=8, wrong_type=ValueError)
         if _IMPORT_ERROR is None:
             parse_up(self.up)
 
@@ -108,9 +107,7 @@ class ViewOptions(VizOptions):
     def __post_init__(self) -> None:
         super().__post_init__()
         for name in ("width", "height"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"--{name}: expected an int >= 1, got {v!r}")
+            checks.integer(f"--{name}", getattr(self, name), minimum=1, wrong_type=ValueError)
 
 
 @dataclass(frozen=True)
@@ -131,8 +128,7 @@ class MapViz(WorldOptions):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not self.ppm > 0:
-            raise ValueError(f"--ppm: expected pixels per metre > 0, got {self.ppm!r}")
+        checks.number("--ppm", self.ppm, above=0, finite=False, what="pixels per metre > 0")
 
 
 @dataclass(frozen=True)
@@ -145,9 +141,7 @@ class PanoramaViz(WorldOptions):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        r = self.resolution
-        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
-            raise ValueError(f"--resolution: expected an int >= 1, got {r!r}")
+        checks.integer("--resolution", self.resolution, minimum=1, wrong_type=ValueError)
 
 
 @dataclass(frozen=True, kw_only=True)

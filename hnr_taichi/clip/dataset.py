@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hnr_taichi import checks
 from hnr_taichi.clip.captions import (
     ObjectInfo,
     _count_ids,
@@ -99,13 +100,11 @@ class DataConfig:
             "grid",
             "workers",
         ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            value = checks.integer(name, getattr(self, name), minimum=1, wrong_type=ValueError)
+            object.__setattr__(self, name, value)
         for name in ("object_crops_per_view", "region_crops_per_view", "min_object_pixels"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+            value = checks.integer(name, getattr(self, name), minimum=0, wrong_type=ValueError)
+            object.__setattr__(self, name, value)
         if not 2 <= self.min_rooms <= self.max_rooms <= 8:
             raise ValueError(
                 f"min_rooms and max_rooms must satisfy 2 <= min_rooms <= max_rooms <= 8, got "
@@ -124,9 +123,7 @@ class DataConfig:
             "region_min_fraction",
             "region_object_share",
         ):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+            checks.number(name, getattr(self, name), minimum=0, maximum=1)
         if len(self.crop_pad) != 2 or not 0.0 <= self.crop_pad[0] <= self.crop_pad[1]:
             raise ValueError(
                 f"crop_pad must be (low, high) with 0 <= low <= high, got {self.crop_pad!r}"
@@ -248,8 +245,7 @@ def render_house_samples(
     captioned. ``split="eval"``: the views at full resolution with the boxes (fixed padding
     ``cfg.eval_pad``) and main-object categories of their object crops.
     """
-    if split not in ("train", "eval"):
-        raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
+    checks.one_of("split", split, ("train", "eval"))
     if world.spec is None:
         raise ValueError("world must be a generated house with a spec (world.spec is None)")
     objects, room_types = house_labels(world.spec)
@@ -450,8 +446,7 @@ _RENDER_FIELDS = (
 
 def dataset_dir(cfg: DataConfig, split: str) -> Path:
     """``<cache_dir>/<split>-<hash of the rendering settings and seeds>``."""
-    if split not in ("train", "eval"):
-        raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
+    checks.one_of("split", split, ("train", "eval"))
     start = cfg.train_seed_start if split == "train" else cfg.heldout_seed_start
     key = {name: getattr(cfg, name) for name in _RENDER_FIELDS}
     from hnr_taichi.world.houses import MESH_VERSION

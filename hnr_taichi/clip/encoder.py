@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hnr_taichi import checks
 from hnr_taichi.clip.weights import LoadedClip, load_clip
 
 __all__ = [
@@ -71,12 +72,10 @@ class ClipEncoderConfig:
             raise ValueError(
                 f"device must be a torch device string, got {self.device!r}"
             ) from error
-        if self.precision not in _PRECISIONS:
-            raise ValueError(f"precision must be one of {_PRECISIONS}, got {self.precision!r}")
-        if not isinstance(self.batch_size, int) or self.batch_size < 1:
-            raise ValueError(f"batch_size must be a positive int, got {self.batch_size!r}")
-        if not isinstance(self.seed, int):
-            raise ValueError(f"seed must be an int, got {self.seed!r}")
+        checks.one_of("precision", self.precision, _PRECISIONS)
+        batch_size = checks.integer("batch_size", self.batch_size, minimum=1, wrong_type=ValueError)
+        object.__setattr__(self, "batch_size", batch_size)
+        object.__setattr__(self, "seed", checks.integer("seed", self.seed, wrong_type=ValueError))
 
 
 class ViewFeatures(NamedTuple):
@@ -176,10 +175,8 @@ class ClipEncoder(nn.Module):
         super().__init__()
         if not isinstance(clip, LoadedClip):
             raise TypeError(f"clip must be a LoadedClip (from load_clip), got {type(clip)}")
-        if precision not in _PRECISIONS:
-            raise ValueError(f"precision must be one of {_PRECISIONS}, got {precision!r}")
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        checks.one_of("precision", precision, _PRECISIONS)
+        batch_size = checks.integer("batch_size", batch_size, minimum=1, wrong_type=ValueError)
         self.model = clip.model.eval()
         for param in self.model.parameters():
             param.requires_grad_(False)

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hnr_taichi import checks
 from hnr_taichi.checkpoint import load_checkpoint, save_checkpoint
 from hnr_taichi.clip.configs import build_clip_model, synthetic_clip_config
 from hnr_taichi.clip.contrastive import contrastive_loss, encode_image_fast, encode_text_fast
@@ -95,23 +96,18 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.data, DataConfig):
             raise TypeError(f"data must be a DataConfig, got {type(self.data).__name__}")
-        if self.model not in ("synthetic", "tiny"):
-            raise ValueError(f"model must be 'synthetic' or 'tiny', got {self.model!r}")
-        if self.precision not in ("auto", "bf16", "fp32"):
-            raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', got {self.precision!r}")
+        checks.one_of("model", self.model, ("synthetic", "tiny"))
+        checks.one_of("precision", self.precision, ("auto", "bf16", "fp32"))
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            value = checks.integer(name, getattr(self, name), minimum=1, wrong_type=ValueError)
+            object.__setattr__(self, name, value)
         if self.batch_size < 2:
             raise ValueError(f"batch_size must be at least 2 (negatives), got {self.batch_size}")
         for name in ("warmup_steps", "threads", "max_train_samples"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+            value = checks.integer(name, getattr(self, name), minimum=0, wrong_type=ValueError)
+            object.__setattr__(self, name, value)
         for name in ("lr", "eps"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+            checks.number(name, getattr(self, name), above=0, finite=False)
         for name in (
             "weight_decay",
             "grad_clip",
@@ -121,16 +117,12 @@ class TrainConfig:
             "object_weight",
             "region_weight",
         ):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+            checks.number(name, getattr(self, name), minimum=0, finite=False)
         if self.view_weight + self.object_weight + self.region_weight <= 0:
             raise ValueError("view_weight, object_weight and region_weight must not all be 0")
-        if not 0.0 <= self.patch_dropout < 1.0:
-            raise ValueError(f"patch_dropout must be in [0, 1), got {self.patch_dropout!r}")
-        if not 0.0 <= self.unmasked_fraction <= 1.0:
-            raise ValueError(f"unmasked_fraction must be in [0, 1], got {self.unmasked_fraction!r}")
-        if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        checks.number("patch_dropout", self.patch_dropout, minimum=0, below=1)
+        checks.number("unmasked_fraction", self.unmasked_fraction, minimum=0, maximum=1)
+        checks.number("min_lr_ratio", self.min_lr_ratio, minimum=0, maximum=1)
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
 

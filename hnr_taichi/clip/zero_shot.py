@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hnr_taichi import checks
 from hnr_taichi.clip.captions import _article
 from hnr_taichi.clip.dataset import (
     DataConfig,
@@ -74,8 +75,7 @@ class EvalConfig:
             )
         if "{room}" not in self.room_prompt:
             raise ValueError(f"room_prompt must contain '{{room}}', got {self.room_prompt!r}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        checks.one_of("precision", self.precision, ("fp32", "bf16"))
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {self.batch_size!r}")
 

@@ -3,31 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 from dataclasses import dataclass
 from typing import Any
+
+from .. import checks
 
 __all__ = ["HNRConfig", "PRECISIONS"]
 
 PRECISIONS = ("fp32", "bf16")
-
-
-def _int(name: str, value: Any, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name}: expected an int >= {minimum}, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
-
-
-def _float(name: str, value: Any, *, minimum: float = 0.0, strict: bool = True) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name}: expected a finite number, got {type(value).__name__}")
-    v = float(value)
-    ok = math.isfinite(v) and (v > minimum if strict else v >= minimum)
-    if not ok:
-        op = ">" if strict else ">="
-        raise ValueError(f"{name}: expected a finite number {op} {minimum}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -80,7 +63,6 @@ class HNRConfig:
         for name in (
             "feature_dim",
             "grid_size",
-            "k_neighbors",
             "n_samples",
             "mlp_width",
             "mlp_layers",
@@ -90,45 +72,33 @@ class HNRConfig:
             "view_ffn",
             "n_pano_views",
             "pano_layers",
-            "rgb_neighbors",
             "rgbd_width",
             "rgbd_layers",
             "depth_resolution",
             "mlp_chunk",
         ):
-            _int(name, getattr(self, name))
-        if self.k_neighbors > 64:
-            raise ValueError(f"k_neighbors: expected at most 64, got {self.k_neighbors}")
-        if self.rgb_neighbors > 64:
-            raise ValueError(f"rgb_neighbors: expected at most 64, got {self.rgb_neighbors}")
-        if self.max_samples_per_ray is not None:
-            _int("max_samples_per_ray", self.max_samples_per_ray)
-        if self.densest_per_ray is not None:
-            _int("densest_per_ray", self.densest_per_ray)
-        _float("hfov_deg", self.hfov_deg)
-        if not self.hfov_deg < 180.0:
-            raise ValueError(f"hfov_deg: expected a value in (0, 180), got {self.hfov_deg!r}")
+            checks.integer(name, getattr(self, name), minimum=1)
+        for name in ("k_neighbors", "rgb_neighbors"):
+            checks.integer(name, getattr(self, name), minimum=1, maximum=64)
+        for name in ("max_samples_per_ray", "densest_per_ray"):
+            if getattr(self, name) is not None:
+                checks.integer(name, getattr(self, name), minimum=1)
+        checks.number("hfov_deg", self.hfov_deg, above=0, below=180)
         for name in ("knn_radius", "sample_radius", "rgb_radius", "far"):
-            _float(name, getattr(self, name))
-        _float("near", self.near, strict=False)
+            checks.number(name, getattr(self, name), above=0)
+        checks.number("near", self.near, minimum=0)
         if not self.near < self.far:
             raise ValueError(f"far: expected far > near, got near={self.near}, far={self.far}")
         for name in ("alpha", "beta", "gamma", "depth_weight"):
-            _float(name, getattr(self, name), strict=False)
-        _float("dropout", self.dropout, strict=False)
-        if not self.dropout < 1.0:
-            raise ValueError(f"dropout: expected a value in [0, 1), got {self.dropout!r}")
+            checks.number(name, getattr(self, name), minimum=0)
+        checks.number("dropout", self.dropout, minimum=0, below=1)
         if self.view_dim % self.view_heads:
             raise ValueError(
                 f"view_heads: expected a divisor of view_dim = {self.view_dim}, "
                 f"got {self.view_heads}"
             )
-        if not isinstance(self.use_pos_embedding, bool):
-            raise TypeError(
-                f"use_pos_embedding: expected a bool, got {type(self.use_pos_embedding).__name__}"
-            )
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
+        checks.flag("use_pos_embedding", self.use_pos_embedding)
+        checks.one_of("precision", self.precision, PRECISIONS)
 
     @property
     def cell_size(self) -> float:

@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
-from .. import geometry
+from .. import checks, geometry
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..feature_cloud import FeatureCloud, RGBPointCloud
 from ..ops import HashGrid, RaySamples
@@ -147,8 +147,7 @@ class HNR(nn.Module):
 
     def set_precision(self, precision: str) -> HNR:
         """Switch between ``"fp32"`` and ``"bf16"``; returns self."""
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
+        checks.one_of("precision", precision, PRECISIONS)
         if precision == "bf16":
             from ..clip import bf16_supported
 
@@ -376,8 +375,10 @@ class HNR(nn.Module):
         if h.shape[0] != p.shape[0]:
             raise ValueError(f"headings: expected shape [{p.shape[0]}], got {tuple(h.shape)}")
         r = depth_resolution
-        if r is not None and (isinstance(r, bool) or not isinstance(r, int) or r < 1):
-            raise ValueError(f"depth_resolution: expected None or a positive int, got {r!r}")
+        if r is not None:
+            r = checks.integer(
+                "depth_resolution", r, minimum=1, what="None or an int >= 1", wrong_type=ValueError
+            )
         poses = geometry.panorama_poses(p, h, n_views=cfg.n_pano_views)  # [n_cand, 12, 4, 4]
         n_cand, n_v = poses.shape[:2]
         with stage(timer, "prepare"):
@@ -430,8 +431,7 @@ class HNR(nn.Module):
         """
         cfg = self.cfg
         r = cfg.depth_resolution if resolution is None else resolution
-        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
-            raise ValueError(f"resolution: expected a positive int, got {resolution!r}")
+        r = checks.integer("resolution", r, minimum=1, wrong_type=ValueError)
         pc = prepare_cloud(cloud, cfg, self._dtype, self._device, grid)
         rgb = prepare_rgb_cloud(rgb_cloud, cfg, self._dtype, self._device)
         m = _as_poses(poses, self._dtype, self._device)

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import torch
 
+from .. import checks
 from ..feature_cloud import FeatureCloud, RGBPointCloud
 from ..ops import (
     HashGrid,
@@ -259,8 +260,7 @@ def select_densest(samples: RaySamples, nb: Neighbors, keep: int) -> tuple[RaySa
     lie along the ray. Exact for rays with at most ``keep`` samples. Not differentiable w.r.t.
     the choice (it is an index selection).
     """
-    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
-        raise ValueError(f"keep: expected an int >= 1, got {keep!r}")
+    keep = checks.integer("keep", keep, minimum=1, wrong_type=ValueError)
     n = samples.t.shape[0]
     device = samples.t.device
     if n == 0:
@@ -366,25 +366,20 @@ def check_early_termination(early_termination: object, termination_round: object
             ``termination_round`` is not an int >= 1.
     """
     if early_termination is not None:
-        if isinstance(early_termination, bool) or not isinstance(early_termination, (int, float)):
-            raise TypeError(
-                "early_termination: expected None or a transmittance threshold in (0, 1), "
-                f"got {type(early_termination).__name__}"
-            )
-        if not 0.0 < float(early_termination) < 1.0:
-            raise ValueError(
-                "early_termination: expected None or a transmittance threshold in (0, 1), "
-                f"got {early_termination!r}"
-            )
-    if (
-        isinstance(termination_round, bool)
-        or not isinstance(termination_round, int)
-        or termination_round < 1
-    ):
-        raise ValueError(
-            f"termination_round: expected an int >= 1 (samples per ray per round), "
-            f"got {termination_round!r}"
+        checks.number(
+            "early_termination",
+            early_termination,
+            above=0.0,
+            below=1.0,
+            what="None or a transmittance threshold in (0, 1)",
         )
+    checks.integer(
+        "termination_round",
+        termination_round,
+        minimum=1,
+        what="an int >= 1 (samples per ray per round)",
+        wrong_type=ValueError,
+    )
 
 
 def _check_inference_only(cloud: PreparedCloud, *modules: torch.nn.Module) -> None:

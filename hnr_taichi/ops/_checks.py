@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import math
-import numbers
 
 import torch
 
+# the scalar checks live in hnr_taichi.checks; the ops call them through this module
+from ..checks import finite_float as finite_float
+from ..checks import nonnegative_int as nonnegative_int
+from ..checks import positive_float as positive_float
+from ..checks import positive_int as positive_int
 from ..runtime import check_device
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
@@ -53,43 +57,3 @@ def same_dtype(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor) -> 
         raise TypeError(
             f"{name}: expected dtype {ref.dtype} (the dtype of {ref_name}), got {x.dtype}"
         )
-
-
-def positive_float(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name}: expected a positive finite number, got {type(value).__name__}")
-    v = float(value)
-    if not math.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
-    return v
-
-
-def finite_float(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name}: expected a finite number, got {type(value).__name__}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{name}: expected a finite number, got {value!r}")
-    return v
-
-
-def positive_int(name: str, value: object, *, maximum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name}: expected an int >= 1, got {type(value).__name__}")
-    v = int(value)
-    if v < 1:
-        raise ValueError(f"{name}: expected an int >= 1, got {v}")
-    if maximum is not None and v > maximum:
-        raise ValueError(f"{name}: expected an int <= {maximum}, got {v}")
-    return v
-
-
-def nonnegative_int(name: str, value: object, *, maximum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name}: expected an int >= 0, got {type(value).__name__}")
-    v = int(value)
-    if v < 0:
-        raise ValueError(f"{name}: expected an int >= 0, got {v}")
-    if maximum is not None and v > maximum:
-        raise ValueError(f"{name}: expected an int <= {maximum}, got {v}")
-    return v

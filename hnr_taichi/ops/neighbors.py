@@ -9,6 +9,7 @@ from typing import Any, NamedTuple
 
 import torch
 
+from .. import checks
 from . import _checks
 
 logger = logging.getLogger(__name__)
@@ -131,8 +132,7 @@ def _build(
     :func:`build_batched_grid` (``pts`` packed, ``batch`` each point's cloud)."""
     from ..kernels.neighbors import build_tables, choose_layout
 
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
+    checks.one_of("layout", layout, LAYOUTS)
     n = pts.shape[0]
     if cell >= _max_squarable(pts.dtype):
         raise ValueError(

@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from hnr_taichi import checks
+
 __all__ = ["FURNITURE_SHAPES", "MESH_VERSIONS", "furniture_parts"]
 
 Part = tuple[trimesh.Trimesh, np.ndarray]
@@ -678,10 +680,8 @@ def furniture_parts(
         ValueError: ``shape`` is not one of :data:`FURNITURE_SHAPES`, or ``version`` is not
             one of :data:`MESH_VERSIONS`.
     """
-    if shape not in _BUILDERS:
-        raise ValueError(f"shape: expected one of {FURNITURE_SHAPES}, got {shape!r}")
-    if version not in MESH_VERSIONS:
-        raise ValueError(f"version: expected one of {MESH_VERSIONS}, got {version!r}")
+    checks.one_of("shape", shape, FURNITURE_SHAPES)
+    checks.one_of("version", version, MESH_VERSIONS)
     c = np.asarray(rgb, np.uint8)[:3]
     if version == 1:
         return _parts_v1(_V1_SHAPES.get(shape, shape), float(d), float(w), float(h), c)

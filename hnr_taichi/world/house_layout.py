@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from hnr_taichi import checks
 from hnr_taichi.world.catalog import ROOM_TYPES, Catalog, Category, load_catalog
 from hnr_taichi.world.furniture import MESH_VERSIONS
 from hnr_taichi.world.house_spec import (
@@ -196,18 +197,12 @@ def validate_spec(spec: HouseSpec, catalog: Catalog | None = None) -> None:
     if not isinstance(spec, HouseSpec):
         raise TypeError(f"spec: expected a HouseSpec, got {type(spec).__name__}")
     catalog = catalog or load_catalog()
-    if spec.mesh_version not in MESH_VERSIONS:
-        raise ValueError(
-            f"spec.mesh_version: expected one of {MESH_VERSIONS}, got {spec.mesh_version!r}"
-        )
+    checks.one_of("spec.mesh_version", spec.mesh_version, MESH_VERSIONS)
     if not (2 <= len(spec.rooms) <= 8):
         raise ValueError(f"spec.rooms: expected 2 to 8 rooms, got {len(spec.rooms)}")
     rooms = {}
     for r in spec.rooms:
-        if r.type not in ROOM_TYPES:
-            raise ValueError(
-                f"spec.rooms[{r.id}].type: expected one of {ROOM_TYPES}, got {r.type!r}"
-            )
+        checks.one_of(f"spec.rooms[{r.id}].type", r.type, ROOM_TYPES)
         p = np.asarray(r.polygon, float)
         if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3 or not np.isfinite(p).all():
             raise ValueError(
@@ -217,8 +212,7 @@ def validate_spec(spec: HouseSpec, catalog: Catalog | None = None) -> None:
     for d in spec.doors:
         if len(d.rooms) != 2 or any(x not in rooms for x in d.rooms):
             raise ValueError(f"spec.doors[{d.id}].rooms: expected two room ids, got {d.rooms}")
-        if d.axis not in ("x", "y"):
-            raise ValueError(f"spec.doors[{d.id}].axis: expected 'x' or 'y', got {d.axis!r}")
+        checks.one_of(f"spec.doors[{d.id}].axis", d.axis, ("x", "y"))
     zones = [_door_zone(d, pad=0.0) for d in spec.doors]
     prints = []
     tol = 1e-3
@@ -227,8 +221,7 @@ def validate_spec(spec: HouseSpec, catalog: Catalog | None = None) -> None:
         cat = catalog.categories.get(o.category)
         if cat is None:
             raise ValueError(f"{where}.category: expected a catalog category, got {o.category!r}")
-        if o.colour not in cat.colours:
-            raise ValueError(f"{where}.colour: expected one of {cat.colours}, got {o.colour!r}")
+        checks.one_of(f"{where}.colour", o.colour, cat.colours)
         if o.room not in rooms:
             raise ValueError(f"{where}.room: expected a room id, got {o.room}")
         rtype = rooms[o.room].type
@@ -390,12 +383,8 @@ def generate_house(
         catalog: furniture catalog (default ``assets/catalog.json``).
         max_objects_per_room: upper bound on furniture per room.
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"seed: expected an int, got {seed!r}")
-    if isinstance(n_rooms, bool) or not isinstance(n_rooms, (int, np.integer)):
-        raise TypeError(f"n_rooms: expected an int, got {n_rooms!r}")
-    if not 2 <= n_rooms <= 8:
-        raise ValueError(f"n_rooms: expected 2 to 8 rooms, got {n_rooms}")
+    seed = checks.integer("seed", seed)
+    n_rooms = checks.integer("n_rooms", n_rooms, minimum=2, maximum=8)
     catalog = catalog or load_catalog()
     rng = np.random.default_rng(int(seed))
     rects = _split_rooms(rng, int(n_rooms))

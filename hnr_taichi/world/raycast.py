@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 from hnr_taichi.world.mesh import MeshData
 
 __all__ = ["RenderResult", "Renderer"]
@@ -49,14 +49,6 @@ def _camera_dirs(height: int, width: int, hfov_deg: float) -> np.ndarray:
     """Cached camera-frame ray directions ``[H*W, 3]`` float32 (unit z component)."""
     d = geometry.ray_directions_camera(height, width, hfov_deg, torch.float32).numpy()
     return np.ascontiguousarray(d.reshape(-1, 3))
-
-
-def _check_resolution(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name}: expected a positive int resolution, got {value!r}")
-    if value <= 0:
-        raise ValueError(f"{name}: expected a positive resolution, got {value}")
-    return int(value)
 
 
 class Renderer:
@@ -125,8 +117,8 @@ class Renderer:
         All views go through one raycast call. ``ids=False`` skips the object / room id
         lookups (their arrays are then filled with -1).
         """
-        height = _check_resolution(height, "height")
-        width = height if width is None else _check_resolution(width, "width")
+        height = checks.integer("height", height, minimum=1)
+        width = height if width is None else checks.integer("width", width, minimum=1)
         m = poses.detach().cpu().numpy() if isinstance(poses, torch.Tensor) else np.asarray(poses)
         if m.dtype == object or not np.issubdtype(m.dtype, np.number):
             raise TypeError(f"poses: expected a numeric array, got dtype {m.dtype}")

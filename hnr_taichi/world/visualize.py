@@ -17,6 +17,7 @@ import numpy as np
 import open3d as o3d
 from PIL import Image
 
+from hnr_taichi import checks
 from hnr_taichi.files import atomic_open
 from hnr_taichi.world.mesh import MeshData
 
@@ -164,9 +165,9 @@ def render_scene_png(
     geometries = [g for g in geometries if not _is_empty(g)]
     if not geometries:
         raise ValueError("geometries: expected at least one non-empty geometry, all are empty")
-    for name, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise ValueError(f"{name}: expected a positive int of pixels, got {v!r}")
+    pixels = "a positive int of pixels"
+    width = checks.integer("width", width, minimum=1, what=pixels, wrong_type=ValueError)
+    height = checks.integer("height", height, minimum=1, what=pixels, wrong_type=ValueError)
     rendering = o3d.visualization.rendering
     try:
         r = rendering.OffscreenRenderer(width, height)

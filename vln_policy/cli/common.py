@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal, get_args
 import torch
 import tyro
 
+from hnr_taichi import checks
 from hnr_taichi.assets import assets_dir
 from vln_policy.agent import VARIANTS, AgentConfig, NavigationModels
 
@@ -103,18 +104,13 @@ class ModelOptions:
     seed: int = 0  # seed of the random fallback weights
 
     def __post_init__(self) -> None:
-        if self.waypoint_source not in get_args(WaypointSource):
-            raise ValueError(
-                f"--waypoint-source: expected one of {get_args(WaypointSource)}, "
-                f"got {self.waypoint_source!r}"
+        checks.one_of("--waypoint-source", self.waypoint_source, get_args(WaypointSource))
+        checks.integer("--max-decisions", self.max_decisions, minimum=1, wrong_type=ValueError)
+        checks.integer("--seed", self.seed, wrong_type=ValueError)
+        if self.clip is not None:
+            checks.text(
+                "--clip", self.clip, strip=True, what="a CLIP weights spec", wrong_type=ValueError
             )
-        d = self.max_decisions
-        if isinstance(d, bool) or not isinstance(d, int) or d < 1:
-            raise ValueError(f"--max-decisions: expected an int >= 1, got {d!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"--seed: expected an int, got {self.seed!r}")
-        if self.clip is not None and not self.clip.strip():
-            raise ValueError(f"--clip: expected a CLIP weights spec, got {self.clip!r}")
 
     def load(self, variant: str, **overrides: Any) -> LoadedSetup:
         """`load_setup` of ``variant`` with these options; ``overrides`` replace some of them
@@ -171,8 +167,7 @@ def load_setup(
     from vln_policy.model import PolicyConfig, PolicyModel
     from vln_policy.waypoints import load_waypoint_predictor
 
-    if variant not in VARIANTS:
-        raise ValueError(f"--variant: expected one of {VARIANTS}, got {variant!r}")
+    checks.one_of("--variant", variant, VARIANTS)
     notes: list[str] = []
     path = _pick_policy(variant, policy)
     meta: dict[str, Any] = {}

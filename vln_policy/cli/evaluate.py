@@ -60,6 +60,7 @@ from typing import Annotated, Any, Literal, get_args
 
 import tyro
 
+from hnr_taichi import checks
 from hnr_taichi.cli import CommandLineError, run_command
 from vln_policy import metrics as vm
 from vln_policy.agent import VARIANTS
@@ -114,10 +115,7 @@ class RunSpec:
     instructions: str = "true"  # "true": the episode's own instruction; "swapped": a donor's
 
     def __post_init__(self) -> None:
-        if self.instructions not in ("true", "swapped"):
-            raise ValueError(
-                f"instructions: expected 'true' or 'swapped', got {self.instructions!r}"
-            )
+        checks.one_of("instructions", self.instructions, ("true", "swapped"))
 
 
 Metres = Annotated[float, tyro.conf.arg(metavar="M")]
@@ -178,16 +176,11 @@ class EvalConfig(ModelOptions, SceneOptions):
             ("--batch-size", self.batch_size),
             ("--n-bootstrap", self.n_bootstrap),
         ):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-                raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
-            if value is not None and value < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {value}")
+            if value is not None:
+                checks.integer(name, value, minimum=1, wrong_type=ValueError)
         if self.shard is not None:
             _parse_shard(self.shard)
-        if self.instructions not in INSTRUCTION_MODES:
-            raise ValueError(
-                f"--instructions: expected one of {INSTRUCTION_MODES}, got {self.instructions!r}"
-            )
+        checks.one_of("--instructions", self.instructions, INSTRUCTION_MODES)
         self.swap_config()
         if self.label is not None:
             if not self.label.strip():

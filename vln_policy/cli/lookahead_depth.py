@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_json
 from vln_policy.cli.common import DEFAULT_EPISODES, DEFAULT_HNR, DEFAULT_HOUSES, DEFAULT_WAYPOINTS
@@ -76,13 +76,14 @@ class LookaheadDepthConfig:
             ("--view-resolution", self.view_resolution),
             ("--threads", self.threads),
         ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
-        res = self.resolutions
-        if not res or any(isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in res):
-            raise ValueError(f"--resolutions: expected ints >= 1, got {list(res)!r}")
-        if not self.clip.strip():
-            raise ValueError(f"--clip: expected a CLIP weights spec, got {self.clip!r}")
+            checks.integer(name, value, minimum=1, wrong_type=ValueError)
+        if not self.resolutions:
+            raise ValueError("--resolutions: expected ints >= 1, got []")
+        for r in self.resolutions:
+            checks.integer("--resolutions", r, minimum=1, wrong_type=ValueError)
+        checks.text(
+            "--clip", self.clip, strip=True, what="a CLIP weights spec", wrong_type=ValueError
+        )
 
 
 def _heading(a: np.ndarray, b: np.ndarray) -> float:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import IO, Any
 
+from hnr_taichi import checks
+
 __all__ = ["DecisionProgress", "end_reason"]
 
 
@@ -31,8 +33,7 @@ class DecisionProgress:
     """
 
     def __init__(self, budget: int, enabled: bool = True, file: IO[str] | None = None) -> None:
-        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-            raise ValueError(f"budget: expected an int >= 1, got {budget!r}")
+        budget = checks.integer("budget", budget, minimum=1, wrong_type=ValueError)
         self.budget = budget
         self.bar = None
         if enabled:

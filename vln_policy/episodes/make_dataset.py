@@ -22,6 +22,7 @@ from typing import Literal, TypeVar
 
 import tyro
 
+from hnr_taichi import checks
 from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_bytes
 from hnr_taichi.provenance import git_revision, read_versions
@@ -48,14 +49,10 @@ class DatasetConfig:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"{f.name}: expected an int, got {v!r}")
+            object.__setattr__(self, f.name, checks.integer(f.name, getattr(self, f.name)))
         for name in ("n_train_houses", "n_val_unseen_houses"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
-        if not 2 <= self.n_rooms <= 8:
-            raise ValueError(f"n_rooms: expected 2 to 8, got {self.n_rooms}")
+            checks.integer(name, getattr(self, name), minimum=1)
+        checks.integer("n_rooms", self.n_rooms, minimum=2, maximum=8)
         if set(self.house_seeds("train")) & set(self.house_seeds("val_unseen")):
             raise ValueError(
                 "val_unseen_house_seed: expected held-out seeds disjoint from the train seeds "
@@ -88,9 +85,7 @@ class MakeEpisodesCommand(DatasetConfig, GeneratorConfig):
         self.dataset_config()
         if not self.splits or not set(self.splits) <= set(SPLITS):
             raise ValueError(f"splits: expected one or more of {SPLITS}, got {self.splits!r}")
-        w = self.workers
-        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
-            raise ValueError(f"workers: expected an int >= 1, got {w!r}")
+        checks.integer("workers", self.workers, minimum=1, wrong_type=ValueError)
 
     def generator_config(self) -> GeneratorConfig:
         return _fields_of(self, GeneratorConfig)

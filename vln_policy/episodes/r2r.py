@@ -27,7 +27,6 @@ from __future__ import annotations
 import gzip
 import json
 import logging
-import math
 import os
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -37,6 +36,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from hnr_taichi import checks
 from hnr_taichi.files import atomic_open
 from vln_policy.episodes import habitat_frame as hf
 
@@ -113,11 +113,10 @@ class Goal:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position", _point("position", self.position))
-        if not (isinstance(self.radius, (int, float)) and math.isfinite(self.radius)):
-            raise ValueError(f"radius: expected a finite number, got {self.radius!r}")
-        if self.radius <= 0:
+        radius = checks.number("radius", self.radius, wrong_type=ValueError)
+        if radius <= 0:
             raise ValueError(f"radius: expected > 0, got {self.radius}")
-        object.__setattr__(self, "radius", float(self.radius))
+        object.__setattr__(self, "radius", radius)
 
 
 @dataclass(frozen=True)
@@ -138,30 +137,23 @@ class Episode:
     def __post_init__(self) -> None:
         object.__setattr__(self, "episode_id", _episode_id(self.episode_id))
         eid = self.episode_id
-        if isinstance(self.trajectory_id, bool) or not isinstance(self.trajectory_id, int):
-            raise TypeError(
-                f"episode {eid}: trajectory_id: expected int, got {self.trajectory_id!r}"
-            )
-        if not isinstance(self.scene_id, str) or not self.scene_id:
-            raise ValueError(
-                f"episode {eid}: scene_id: expected a non-empty str, got {self.scene_id!r}"
-            )
+        trajectory_id = checks.integer(f"episode {eid}: trajectory_id", self.trajectory_id)
+        object.__setattr__(self, "trajectory_id", trajectory_id)
+        checks.text(f"episode {eid}: scene_id", self.scene_id, wrong_type=ValueError)
         start = _point(f"episode {eid}: start_position", self.start_position)
         object.__setattr__(self, "start_position", start)
-        if not (isinstance(self.start_yaw, (int, float)) and math.isfinite(self.start_yaw)):
-            raise ValueError(
-                f"episode {eid}: start_yaw: expected a finite angle, got {self.start_yaw!r}"
-            )
+        checks.number(
+            f"episode {eid}: start_yaw",
+            self.start_yaw,
+            what="a finite angle",
+            wrong_type=ValueError,
+        )
         object.__setattr__(self, "start_yaw", float(hf.wrap_angle(self.start_yaw)))
         goals = tuple(self.goals)
         if not goals or not all(isinstance(g, Goal) for g in goals):
             raise ValueError(f"episode {eid}: goals: expected one or more Goal, got {goals!r}")
         object.__setattr__(self, "goals", goals)
-        if not isinstance(self.instruction_text, str):
-            raise TypeError(
-                f"episode {eid}: instruction_text: expected str, "
-                f"got {type(self.instruction_text).__name__}"
-            )
+        checks.text(f"episode {eid}: instruction_text", self.instruction_text, empty=True)
         n_words = len(self.instruction_text.split())
         if n_words == 0:
             raise ValueError(
@@ -182,11 +174,15 @@ class Episode:
         object.__setattr__(self, "reference_path", ref)
         g = self.geodesic_distance
         if g is not None:
-            if not (isinstance(g, (int, float)) and not math.isnan(g) and g >= 0):
-                raise ValueError(
-                    f"episode {eid}: geodesic_distance: expected a number >= 0 or None, got {g!r}"
-                )
-            object.__setattr__(self, "geodesic_distance", float(g))
+            g = checks.number(
+                f"episode {eid}: geodesic_distance",
+                g,
+                minimum=0,
+                finite=False,
+                what="a number >= 0 or None",
+                wrong_type=ValueError,
+            )
+            object.__setattr__(self, "geodesic_distance", g)
 
     @property
     def goal(self) -> Goal:
@@ -224,9 +220,10 @@ class GroundTruth:
         object.__setattr__(
             self, "locations", _points(f"episode {eid}: locations", self.locations, 1)
         )
-        fs = self.forward_steps
-        if isinstance(fs, bool) or not isinstance(fs, int) or fs < 0:
-            raise ValueError(f"episode {eid}: forward_steps: expected an int >= 0, got {fs!r}")
+        fs = checks.integer(
+            f"episode {eid}: forward_steps", self.forward_steps, minimum=0, wrong_type=ValueError
+        )
+        object.__setattr__(self, "forward_steps", fs)
         actions = tuple(self.actions)
         valid = set(ACTIONS.values())
         bad = [a for a in actions if isinstance(a, bool) or a not in valid]
@@ -328,9 +325,7 @@ class GroundTruthSet:
 
 
 def _check_frame(frame: object, name: str = "frame") -> str:
-    if frame not in FRAMES:
-        raise ValueError(f"{name}: expected one of {FRAMES}, got {frame!r}")
-    return str(frame)
+    return str(checks.one_of(name, frame, FRAMES))
 
 
 def _read_gzip_json(path: str | os.PathLike[str]) -> Any:

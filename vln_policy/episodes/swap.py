@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from hnr_taichi import checks
 from vln_policy.episodes.r2r import Episode
 
 __all__ = [
@@ -77,12 +77,16 @@ class SwapConfig:
     min_goal_distance: float = DEFAULT_MIN_GOAL_DISTANCE  # m, straight line, donor goal beyond
 
     def __post_init__(self) -> None:
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed: expected an int >= 0, got {self.seed!r}")
-        d = self.min_goal_distance
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d < 0:
-            raise ValueError(f"min_goal_distance: expected a finite number >= 0 (m), got {d!r}")
-        object.__setattr__(self, "min_goal_distance", float(d))
+        seed = checks.integer("seed", self.seed, minimum=0, wrong_type=ValueError)
+        object.__setattr__(self, "seed", seed)
+        d = checks.number(
+            "min_goal_distance",
+            self.min_goal_distance,
+            minimum=0,
+            what="a finite number >= 0 (m)",
+            wrong_type=ValueError,
+        )
+        object.__setattr__(self, "min_goal_distance", d)
 
 
 @dataclass(frozen=True)
