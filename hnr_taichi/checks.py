@@ -26,6 +26,7 @@ from collections.abc import Iterable
 from typing import Any, TypeVar
 
 __all__ = [
+    "divisor",
     "finite_float",
     "flag",
     "integer",
@@ -196,3 +197,11 @@ def nonnegative_int(name: str, value: Any, *, maximum: int | None = None) -> int
     """An int >= 0 (and <= ``maximum`` when given), as an ``int``."""
     v = integer(name, value, minimum=0)
     return v if maximum is None else integer(name, v, maximum=maximum)
+
+
+def divisor(name: str, value: int, of_name: str, of_value: int) -> int:
+    """``value`` (already checked as an int >= 1) divides ``of_value`` (the argument
+    ``of_name``), e.g. attention heads of a width; ValueError otherwise."""
+    if of_value % value:
+        raise ValueError(f"{name}: expected a divisor of {of_name} = {of_value}, got {value}")
+    return value

@@ -154,10 +154,9 @@ class PretrainConfig:
             raise ValueError(
                 f"max_move: expected more than min_move = {self.min_move}, got {self.max_move}"
             )
-        if self.rgbd_resolution and self.render_resolution % self.rgbd_resolution:
-            raise ValueError(
-                f"rgbd_resolution: expected a divisor of render_resolution = "
-                f"{self.render_resolution}, got {self.rgbd_resolution}"
+        if self.rgbd_resolution:
+            checks.divisor(
+                "rgbd_resolution", self.rgbd_resolution, "render_resolution", self.render_resolution
             )
         if self.time_budget_min is not None:
             checks.number(

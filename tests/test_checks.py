@@ -256,3 +256,11 @@ def test_ops_checks_are_the_shared_ones():
 
     for name in ("positive_int", "nonnegative_int", "positive_float", "finite_float"):
         assert getattr(_checks, name) is getattr(checks, name)
+
+
+def test_divisor_names_both_arguments():
+    assert checks.divisor("n_heads", 4, "hidden_size", 128) == 4
+    with pytest.raises(
+        ValueError, match=r"n_heads: expected a divisor of hidden_size = 128, got 3"
+    ):
+        checks.divisor("n_heads", 3, "hidden_size", 128)

@@ -123,10 +123,7 @@ class PolicyConfig:
         ):
             value = checks.integer(name, getattr(self, name), minimum=low, wrong_type=ValueError)
             object.__setattr__(self, name, value)
-        if self.hidden_size % self.n_heads:
-            raise ValueError(
-                f"n_heads: expected a divisor of hidden_size={self.hidden_size}, got {self.n_heads}"
-            )
+        checks.divisor("n_heads", self.n_heads, "hidden_size", self.hidden_size)
         checks.number("dropout", self.dropout, minimum=0, below=1, wrong_type=ValueError)
         checks.number(
             "distance_scale",

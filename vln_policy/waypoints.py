@@ -92,10 +92,7 @@ class WaypointPredictorConfig:
         for name, low in (("hidden_size", 1), ("n_layers", 0), ("n_heads", 1)):
             value = checks.integer(name, getattr(self, name), minimum=low, wrong_type=ValueError)
             object.__setattr__(self, name, value)
-        if self.hidden_size % self.n_heads:
-            raise ValueError(
-                f"n_heads: expected a divisor of hidden_size={self.hidden_size}, got {self.n_heads}"
-            )
+        checks.divisor("n_heads", self.n_heads, "hidden_size", self.hidden_size)
         checks.number("dropout", self.dropout, minimum=0, below=1, wrong_type=ValueError)
         channels = tuple(self.cnn_channels)
         if not channels:

@@ -92,11 +92,7 @@ class HNRConfig:
         for name in ("alpha", "beta", "gamma", "depth_weight"):
             checks.number(name, getattr(self, name), minimum=0)
         checks.number("dropout", self.dropout, minimum=0, below=1)
-        if self.view_dim % self.view_heads:
-            raise ValueError(
-                f"view_heads: expected a divisor of view_dim = {self.view_dim}, "
-                f"got {self.view_heads}"
-            )
+        checks.divisor("view_heads", self.view_heads, "view_dim", self.view_dim)
         checks.flag("use_pos_embedding", self.use_pos_embedding)
         checks.one_of("precision", self.precision, PRECISIONS)
 
