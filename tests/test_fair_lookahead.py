@@ -199,7 +199,7 @@ def test_checkpoints_before_the_fairness_settings_keep_their_behaviour(tmp_path)
     """A policy whose recorded agent settings predate the new fields runs as it was trained."""
     import dataclasses
 
-    from vln_policy.cli.common import LEGACY_AGENT_SETTINGS, load_setup
+    from vln_policy.checkpoints import LEGACY_AGENT_SETTINGS, load_setup
     from vln_policy.model import save_policy
 
     clip = tiny_clip()

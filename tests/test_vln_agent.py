@@ -210,7 +210,7 @@ def test_agent_config_errors_name_the_argument():
 
 def test_lookahead_depth_evaluation_rows(world, clip):
     from hnr_taichi.model import HNR, HNRConfig
-    from vln_policy.cli.lookahead_depth import evaluate_lookahead_depth
+    from vln_policy.lookahead_depth import evaluate_lookahead_depth
 
     torch.manual_seed(0)
     hnr = HNR(HNRConfig.small(n_samples=16, mlp_layers=1, view_layers=1)).eval()

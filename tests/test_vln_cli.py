@@ -224,7 +224,7 @@ def test_evaluate_shards_merge_into_the_whole_run(vln_cli_files, tmp_path):
 def test_policy_with_retired_or_unknown_agent_setting(vln_cli_files, tmp_path):
     """A retired setting in an older checkpoint is dropped with a note; an unknown one is an
     error naming the file and the setting."""
-    from vln_policy.cli.common import load_setup
+    from vln_policy.checkpoints import load_setup
 
     r = vln_cli_files["root"]
     clip = ClipEncoder(random_clip(tiny_clip_config(), seed=0))
@@ -239,3 +239,40 @@ def test_policy_with_retired_or_unknown_agent_setting(vln_cli_files, tmp_path):
     save_policy(bad, tiny_policy(clip), {**meta, "agent": {**agent, "warp_drive": 1}})
     with pytest.raises(ValueError, match=r"bad\.pt.*warp_drive"):
         load_setup("single_view", bad, None, None, None, waypoint_source="occupancy")
+
+
+def test_command_modules_re_export_what_moved_to_the_library():
+    """The evaluation, loading and drawing that moved out of the command-line modules stay
+    importable under their old names there (the same objects as the library's)."""
+    from vln_policy import checkpoints, evaluation, lookahead_depth, plots
+    from vln_policy.cli import common
+    from vln_policy.cli import lookahead_depth as lookahead_depth_cli
+
+    for name in (
+        "PAIRED_METRICS",
+        "SWAP_SUFFIX",
+        "RunSpec",
+        "display_order",
+        "instruction_differences",
+        "instruction_table",
+        "markdown_table",
+        "paired_differences",
+        "paired_table",
+    ):
+        assert getattr(evaluate, name) is getattr(evaluation, name), name
+    assert evaluate._combine_rows is evaluation.combine_rows
+    assert evaluate._write_report is evaluation.write_report
+    assert evaluate._is_skipped is evaluation.is_skipped
+    for name in (
+        "ASSETS",
+        "DEFAULT_CLIP",
+        "LEGACY_AGENT_SETTINGS",
+        "RETIRED_AGENT_SETTINGS",
+        "LoadedSetup",
+        "default_policy_path",
+        "load_setup",
+    ):
+        assert getattr(common, name) is getattr(checkpoints, name), name
+    assert lookahead_depth_cli.evaluate_lookahead_depth is lookahead_depth.evaluate_lookahead_depth
+    assert navigate.draw_map is plots.draw_map and navigate.draw_cloud is plots.draw_cloud
+    assert navigate._auto_variant is checkpoints.auto_variant

@@ -1,8 +1,9 @@
 """Swapped instructions and the path bootstrap of vln-eval.
 
-The donor rule on hand-built episode sets (no world needed), the paired path bootstrap on
-hand-built report rows, and tiny end-to-end vln-eval runs (the 3-room shipped house, a tiny
-random CLIP and policy, 2 decisions) with true, swapped and both instructions, and their merge.
+The donor rule on hand-built episode sets (no world needed), the paired path bootstrap of
+`vln_policy.evaluation` on hand-built report rows, and tiny end-to-end vln-eval runs (the
+3-room shipped house, a tiny random CLIP and policy, 2 decisions) with true, swapped and both
+instructions, and their merge.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hnr_taichi.clip import ClipEncoder, random_clip, save_clip
+from vln_policy import evaluation
 from vln_policy import metrics as vm
 from vln_policy.agent import AgentConfig, LookaheadAgent
 from vln_policy.cli import evaluate
@@ -198,7 +200,7 @@ def test_paired_difference_resamples_the_same_paths_in_both():
     base = _row("x", [0.0] * (3 * n_paths))
     # every path: one paraphrase succeeds, two fail -> every path's mean difference is 1/3
     other = _row("x (swapped instructions)", [1.0, 0.0, 0.0] * n_paths, "swapped")
-    (d,) = evaluate.instruction_differences([base, other], n_bootstrap=500)
+    (d,) = evaluation.instruction_differences([base, other], n_bootstrap=500)
     assert (d["name"], d["baseline"]) == ("x (swapped instructions)", "x")
     assert d["bootstrap_unit"] == "path" and d["n_paths"] == n_paths and d["n"] == 3 * n_paths
     assert d["mean"]["sr"] == pytest.approx(1 / 3)
@@ -211,7 +213,7 @@ def test_paired_difference_resamples_the_same_paths_in_both():
     # = the path bootstrap of the per-episode differences (same generator, same draws)
     rng = np.random.default_rng(1)
     varied = _row("y", list(rng.integers(0, 2, 3 * n_paths).astype(float)))
-    (d2,) = evaluate.paired_differences([base, varied], n_bootstrap=300)
+    (d2,) = evaluation.paired_differences([base, varied], n_bootstrap=300)
     paths = [k // 3 for k in range(3 * n_paths)]
     sr = np.array([e["sr"] for e in varied["episodes"]])
     expect = vm.bootstrap_ci(sr, 300, rng=np.random.default_rng(0), clusters=paths)
@@ -225,19 +227,19 @@ def test_differences_pair_by_instructions_and_order_rows():
         _row("b (swapped instructions)", [0.0, 0.0, 0.0], "swapped"),
         _row("a (swapped instructions)", [1.0, 0.0, 0.0], "swapped"),
     ]
-    names = [r["name"] for r in evaluate.display_order(rows)]
+    names = [r["name"] for r in evaluation.display_order(rows)]
     assert names == ["a", "a (swapped instructions)", "b", "b (swapped instructions)"]
-    paired = evaluate.paired_differences(rows, n_bootstrap=50)
+    paired = evaluation.paired_differences(rows, n_bootstrap=50)
     assert [(d["name"], d["baseline"]) for d in paired] == [
         ("b", "a"),
         ("a (swapped instructions)", "b (swapped instructions)"),
     ]
-    instr = evaluate.instruction_differences(rows, n_bootstrap=50)
+    instr = evaluation.instruction_differences(rows, n_bootstrap=50)
     assert [(d["baseline"], round(d["mean"]["sr"], 6)) for d in instr] == [
         ("b", round(-1 / 3, 6)),
         ("a", round(-1 / 3, 6)),
     ]
-    table = evaluate.instruction_table(instr)
+    table = evaluation.instruction_table(instr)
     assert "swapped - true instructions" in table and "| a | 3 | 1 |" in table
 
 

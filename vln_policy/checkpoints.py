@@ -1,17 +1,65 @@
 """Loading what navigation runs on: the policy checkpoints of `vln_policy.train`, HNR for
-navigation, and the networks of a run (`NavigationModels`) from their specs and paths."""
+navigation, the networks of a run (`NavigationModels`) from their specs and paths, and
+everything a navigation run needs with reported fallbacks (`load_setup`: a missing checkpoint
+is named together with the command that creates it and replaced by a stand-in).
+
+The default checkpoints are in the assets folder (`ASSETS`): ``policy/policy_<variant>.pt``
+(`default_policy_path`), ``clip/synthetic_clip.pt`` (`DEFAULT_CLIP`)."""
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from hnr_taichi import checks
+from hnr_taichi.assets import assets_dir
 from hnr_taichi.checkpoint import load_checkpoint
-from vln_policy.agent import NavigationModels
+from vln_policy.agent import VARIANTS, AgentConfig, NavigationModels
 from vln_policy.model import POLICY_MODEL_NAME, PolicyConfig, PolicyModel
 from vln_policy.waypoints import load_waypoint_predictor
 
-__all__ = ["build_models", "load_hnr", "load_policy_checkpoint"]
+__all__ = [
+    "ASSETS",
+    "DEFAULT_CLIP",
+    "LEGACY_AGENT_SETTINGS",
+    "RETIRED_AGENT_SETTINGS",
+    "LoadedSetup",
+    "auto_variant",
+    "build_models",
+    "default_policy_path",
+    "load_hnr",
+    "load_policy_checkpoint",
+    "load_setup",
+]
+
+ASSETS = assets_dir()  # $HNR_TAICHI_ASSETS, the checkout or the installed copy
+DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip.pt"
+
+#: agent settings that earlier policy checkpoints record and the agent no longer has, with why
+RETIRED_AGENT_SETTINGS = {
+    "lookahead_depth_size": "HNR's lookahead depth now comes from its RGB-D branch, see "
+    "AgentConfig.lookahead_depth_resolution and waypoint_depth_size",
+}
+
+
+#: agent settings added later, with the value that reproduces a checkpoint that predates them
+#: (the behaviour it was trained and evaluated with)
+LEGACY_AGENT_SETTINGS = {
+    "stop_against": "branch",
+    "lookahead_max_turn_deg": 180.0,
+    "lookahead_beyond_candidate": False,
+    "teacher_stop_when_no_closer": False,
+    "candidate_keeps_current_view": False,
+}
+
+
+def default_policy_path(variant: str) -> Path:
+    """``assets/policy/policy_<variant>.pt``."""
+    return ASSETS / "policy" / f"policy_{variant}.pt"
 
 
 def build_models(
@@ -54,3 +102,162 @@ def load_policy_checkpoint(path: str | Path) -> tuple[PolicyModel, dict[str, Any
         raise ValueError(f"checkpoint file {str(path)!r}: not a loadable policy ({exc})") from exc
     meta = {k: v for k, v in ckpt.state.items() if k not in ("model", "optimizer")}
     return model.eval(), meta
+
+
+@dataclass
+class LoadedSetup:
+    """Models + agent config + human-readable notes on what was loaded or substituted."""
+
+    models: NavigationModels
+    config: AgentConfig
+    notes: list[str]
+    policy_path: Path | None
+    clip_spec: str
+
+
+def _pick_policy(variant: str, given: Path | None) -> Path | None:
+    if given is not None:
+        if not given.is_file():
+            raise FileNotFoundError(
+                f"--policy: expected an existing policy checkpoint, got {str(given)!r}"
+            )
+        return given
+    for v in (variant, "single_view"):
+        p = default_policy_path(v)
+        if p.is_file():
+            return p
+    return None
+
+
+def load_setup(
+    variant: str,
+    policy: Path | None,
+    waypoints: Path | None,
+    hnr: Path | None,
+    clip: str | None,
+    waypoint_source: str = "auto",
+    max_decisions: int = 15,
+    candidate_only: bool = False,
+    seed: int = 0,
+    **agent_overrides: Any,
+) -> LoadedSetup:
+    """Load everything a navigation run needs, with fallbacks that are written to ``notes``.
+
+    Raises:
+        ValueError: a checkpoint of another model (the message names the file and the model).
+    """
+    from hnr_taichi.clip import ClipEncoder, load_clip
+
+    checks.one_of("--variant", variant, VARIANTS)
+    notes: list[str] = []
+    path = _pick_policy(variant, policy)
+    meta: dict[str, Any] = {}
+    model = None
+    if path is not None:
+        model, meta = load_policy_checkpoint(path)
+        trained_variant = meta.get("agent", {}).get("variant")
+        notes.append(
+            f"policy: {path} (trained as {trained_variant}, {meta.get('iteration')} iterations)"
+        )
+        if trained_variant and trained_variant != variant:
+            notes.append(
+                f"note: the policy was trained for {trained_variant!r}, run here as {variant!r}"
+            )
+    else:
+        notes.append(
+            f"policy: MISSING {default_policy_path(variant)} -> using a RANDOMLY INITIALISED "
+            f"policy (seed {seed}); create it with: vln-train policy --variant {variant} "
+            f"--out runs/policy_{variant} and copy runs/policy_{variant}/policy.pt there"
+        )
+    clip_spec = clip or meta.get("clip")
+    if clip_spec is None:
+        clip_spec = "synthetic" if DEFAULT_CLIP.is_file() else "random"
+        if clip_spec == "random":
+            notes.append(
+                f"clip: MISSING {DEFAULT_CLIP} -> random CLIP weights (train the synthetic "
+                "CLIP with scripts/train_synthetic_clip.py)"
+            )
+    encoder = ClipEncoder(load_clip(clip_spec, seed=0))
+    notes.append(f"clip: {clip_spec} ({encoder.source})")
+    if model is None:
+        torch.manual_seed(seed)
+        model = PolicyModel(
+            PolicyConfig(
+                hidden_size=128,
+                n_heads=4,
+                ffn_size=256,
+                text_dim=int(encoder.text_width),
+                view_dim=int(encoder.embed_dim),
+            )
+        ).eval()
+    wp = None
+    if waypoint_source in ("auto", "predictor"):
+        if waypoints is not None and Path(waypoints).is_file():
+            wp = load_waypoint_predictor(waypoints)
+            notes.append(f"waypoints: {waypoints}")
+            source = "predictor"
+        elif waypoint_source == "predictor":
+            raise FileNotFoundError(
+                f"--waypoints: expected an existing waypoint checkpoint, got {str(waypoints)!r} "
+                "(create it with: vln-train waypoints --out runs/waypoints)"
+            )
+        else:
+            source = "occupancy"
+            notes.append(
+                f"waypoints: MISSING {waypoints} -> occupancy-grid oracle candidates; create it "
+                "with: vln-train waypoints --out runs/waypoints (then copy waypoints.pt)"
+            )
+    else:
+        source = "occupancy"
+        notes.append("waypoints: occupancy-grid oracle (--waypoint-source occupancy)")
+    hnr_model = None
+    if variant == "hnr_lookahead":
+        from hnr_taichi.model import HNR, HNRConfig
+
+        if hnr is not None and Path(hnr).is_file():
+            hnr_model = load_hnr(hnr)
+            notes.append(f"hnr: {hnr} ({hnr_model.precision})")
+        else:
+            torch.manual_seed(seed)
+            hnr_model = HNR(HNRConfig.small()).eval()
+            notes.append(
+                f"hnr: MISSING {hnr} -> a RANDOMLY INITIALISED HNRConfig.small() model; "
+                "create it with the HNR pre-training command (hnr-pretrain)"
+            )
+    agent_kw = dict(meta.get("agent", {}))
+    if "agent" in meta:
+        for key, value in LEGACY_AGENT_SETTINGS.items():
+            agent_kw.setdefault(key, value)
+    known = {f.name for f in dataclasses.fields(AgentConfig)}
+    for key in sorted(set(agent_kw) - known):
+        if key not in RETIRED_AGENT_SETTINGS:
+            raise ValueError(
+                f"checkpoint file {str(path)!r}: unknown agent setting {key!r} "
+                f"(expected AgentConfig fields: {sorted(known)})"
+            )
+        notes.append(f"agent: ignoring {key}={agent_kw.pop(key)!r} ({RETIRED_AGENT_SETTINGS[key]})")
+    agent_kw.update(
+        variant=variant,
+        waypoint_source=source,
+        max_decisions=max_decisions,
+        branch_max=not candidate_only,
+    )
+    agent_kw.update(agent_overrides)
+    config = AgentConfig(**agent_kw)
+    models = NavigationModels(encoder, model, wp, hnr_model)
+    return LoadedSetup(models, config, notes, path, clip_spec)
+
+
+def auto_variant(policy: Path | None) -> str:
+    """The variant the given policy was trained for; without one, the method's own variant
+    (HNR lookahead) when its policy is shipped, else single-view."""
+    path = policy
+    if path is None:
+        path = next(
+            (p for p in map(default_policy_path, ("hnr_lookahead", "single_view")) if p.is_file()),
+            None,
+        )
+    if path is not None and Path(path).is_file():
+        _, meta = load_policy_checkpoint(path)
+        return meta.get("agent", {}).get("variant", "single_view")
+    return "single_view"

@@ -3,7 +3,9 @@
 - `episode_map_figure`: the top-down map of an episode: start, goal and its success radius,
   the reference path, the agent's path, every decision's position (numbered), candidates and
   lookahead nodes, with a legend, room and furniture labels placed without overlap, the
-  instruction and the metrics printed on the figure.
+  instruction and the metrics printed on the figure; `draw_map` saves it as a PNG.
+- `draw_cloud`: a saved feature cloud with the agent's path, rendered offscreen with open3d
+  (in a child process) to a PNG: ``vln-navigate``'s cloud picture.
 - `decision_figure`: one decision (`vln_policy.agent.DecisionTrace`): the observed panorama,
   each candidate's real and predicted views side by side with the policy's probability, and
   the map so far: what to open to see why an episode failed (`vln_policy.panels` gathers the
@@ -11,16 +13,19 @@
 - `navigation_results_figure`: ``vln-eval``'s results: SR, SPL and nDTW of every
   configuration with their 95 % bootstrap intervals, and the paired differences.
 
-Every function returns a `matplotlib.figure.Figure` (Agg canvas, no pyplot); save it with
-`hnr_taichi.plots.save_figure`.
+The ``*_figure`` functions return a `matplotlib.figure.Figure` (Agg canvas, no pyplot); save
+it with `hnr_taichi.plots.save_figure`. The ``draw_*`` functions write a PNG and return its
+path.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -38,11 +43,14 @@ from hnr_taichi.plots import (
     new_figure,
     place_labels,
     plot_style,
+    save_figure,
 )
 
 __all__ = [
     "CandidateViews",
     "decision_figure",
+    "draw_cloud",
+    "draw_map",
     "episode_map_figure",
     "navigation_results_figure",
 ]
@@ -279,6 +287,66 @@ def episode_map_figure(
         )
         _header(fig, lines, 0.12)
     return fig
+
+
+def draw_map(
+    world: Any,
+    result: Any,
+    episode: Any,
+    path: Path,
+    success_distance: float = 3.0,
+    variant: str | None = None,
+    max_decisions: int | None = None,
+) -> Path:
+    """Top-down map PNG at ``path`` (`episode_map_figure` of the `EpisodeResult` ``result``):
+    start, goal and success radius, reference path, agent path, numbered decision points,
+    candidates and lookahead nodes, with a legend, labels placed without overlap and the
+    instruction. Returns the path written."""
+    fig = episode_map_figure(
+        world, episode, result, success_distance, variant=variant, max_decisions=max_decisions
+    )
+    return save_figure(fig, path)
+
+
+def draw_cloud(cloud_npz: Path, path: Path, floor_z: float, trajectory: np.ndarray) -> Path:
+    """open3d offscreen PNG of a saved feature cloud (PCA colours, ceiling cut) with the path.
+
+    Runs in a child process: open3d's offscreen renderer can crash (SIGSEGV) in a process that
+    already holds open3d raycasting scenes and Taichi/LLVM state; a child keeps the command
+    alive and reports the failure.
+    """
+    import subprocess
+
+    t = np.asarray(trajectory, float).reshape(-1, 3)
+    if len(t) > 1:  # a zero-length line crashes open3d's renderer: drop repeated points
+        t = t[np.r_[True, np.linalg.norm(np.diff(t, axis=0), axis=1) > 1e-6]]
+    traj = path.with_suffix(".trajectory.npy")
+    np.save(traj, t)
+    code = (
+        "import sys, numpy as np\n"
+        "from hnr_taichi.feature_cloud import FeatureCloud\n"
+        "from hnr_taichi.world.visualize import path_to_open3d, render_scene_png\n"
+        "cloud = FeatureCloud.load(sys.argv[1]); zmax = float(sys.argv[3])\n"
+        "pc = cloud.to_open3d('pca')\n"
+        "keep = np.nonzero(np.asarray(pc.points)[:, 2] < zmax)[0]\n"
+        "geoms = [pc.select_by_index(keep.tolist())]\n"
+        "t = np.load(sys.argv[4])\n"
+        "if len(t) > 1: geoms.append(path_to_open3d(t + [0, 0, 0.1]))\n"
+        "render_scene_png(geoms, sys.argv[2], 800, 600, point_size=6.0)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(cloud_npz), str(path), str(floor_z + 2.0), str(traj)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    traj.unlink(missing_ok=True)
+    if proc.returncode != 0 or not path.is_file():
+        tail = (proc.stderr or "").strip().splitlines()[-3:]
+        raise RuntimeError(
+            f"open3d offscreen rendering failed (exit code {proc.returncode}): {' | '.join(tail)}"
+        )
+    return path
 
 
 # ----------------------------------------------------------------------------- decisions

@@ -17,6 +17,10 @@ Examples::
     vln-navigate --variant hnr_lookahead --panels outputs/panels
     vln-navigate --episodes my.json.gz --house my_house.glb --policy runs/p/policy.pt
     vln-navigate --episodes my.json.gz --scenes-dir my_meshes/ --up y
+
+This module holds the command line (`NavigateConfig`, `main`, `navigate`); the pictures are
+`vln_policy.plots.draw_map` and `vln_policy.plots.draw_cloud` (re-exported here), the models
+come from `vln_policy.checkpoints.load_setup`.
 """
 
 from __future__ import annotations
@@ -29,15 +33,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-import numpy as np
 import tyro
 
 from hnr_taichi.cli import run_command
 from hnr_taichi.files import atomic_write_json
-from vln_policy.agent import EpisodeResult
+from vln_policy.checkpoints import auto_variant
 from vln_policy.cli.common import Flag, FolderOrNone, ModelOptions, Variant
 from vln_policy.cli.progress import DecisionProgress, end_reason
 from vln_policy.cli.scenes import References, SceneOptions, find_ground_truth
+from vln_policy.plots import draw_cloud, draw_map
+
+_auto_variant = auto_variant  # its name here before it moved to vln_policy.checkpoints
 
 __all__ = ["NavigateConfig", "main", "navigate", "draw_map", "draw_cloud"]
 
@@ -82,68 +88,6 @@ def _load_world(cfg: NavigateConfig, episode):
     return World.from_file(cfg.house, up=cfg.up_axis)
 
 
-def draw_map(
-    world,
-    result: EpisodeResult,
-    episode,
-    path: Path,
-    success_distance: float = 3.0,
-    variant: str | None = None,
-    max_decisions: int | None = None,
-) -> Path:
-    """Top-down map PNG (matplotlib, `vln_policy.plots.episode_map_figure`): start, goal and
-    success radius, reference path, agent path, numbered decision points, candidates and
-    lookahead nodes, with a legend, labels placed without overlap and the instruction."""
-    from hnr_taichi.plots import save_figure
-    from vln_policy.plots import episode_map_figure
-
-    fig = episode_map_figure(
-        world, episode, result, success_distance, variant=variant, max_decisions=max_decisions
-    )
-    return save_figure(fig, path)
-
-
-def draw_cloud(cloud_npz: Path, path: Path, floor_z: float, trajectory: np.ndarray) -> Path:
-    """open3d offscreen PNG of a saved feature cloud (PCA colours, ceiling cut) with the path.
-
-    Runs in a child process: open3d's offscreen renderer can crash (SIGSEGV) in a process that
-    already holds open3d raycasting scenes and Taichi/LLVM state; a child keeps the command
-    alive and reports the failure.
-    """
-    import subprocess
-
-    t = np.asarray(trajectory, float).reshape(-1, 3)
-    if len(t) > 1:  # a zero-length line crashes open3d's renderer: drop repeated points
-        t = t[np.r_[True, np.linalg.norm(np.diff(t, axis=0), axis=1) > 1e-6]]
-    traj = path.with_suffix(".trajectory.npy")
-    np.save(traj, t)
-    code = (
-        "import sys, numpy as np\n"
-        "from hnr_taichi.feature_cloud import FeatureCloud\n"
-        "from hnr_taichi.world.visualize import path_to_open3d, render_scene_png\n"
-        "cloud = FeatureCloud.load(sys.argv[1]); zmax = float(sys.argv[3])\n"
-        "pc = cloud.to_open3d('pca')\n"
-        "keep = np.nonzero(np.asarray(pc.points)[:, 2] < zmax)[0]\n"
-        "geoms = [pc.select_by_index(keep.tolist())]\n"
-        "t = np.load(sys.argv[4])\n"
-        "if len(t) > 1: geoms.append(path_to_open3d(t + [0, 0, 0.1]))\n"
-        "render_scene_png(geoms, sys.argv[2], 800, 600, point_size=6.0)\n"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", code, str(cloud_npz), str(path), str(floor_z + 2.0), str(traj)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    traj.unlink(missing_ok=True)
-    if proc.returncode != 0 or not path.is_file():
-        tail = (proc.stderr or "").strip().splitlines()[-3:]
-        raise RuntimeError(
-            f"open3d offscreen rendering failed (exit code {proc.returncode}): {' | '.join(tail)}"
-        )
-    return path
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """``vln-navigate`` (``--help`` lists the options); returns the exit status: 0, 2 for a
     bad command line, 1 for an input that cannot be used (a missing episode or file, a
@@ -176,7 +120,7 @@ def _run(cfg: NavigateConfig, t_start: float) -> int:
     refs = References(read_ground_truth(gt_path) if gt_path is not None else None)
     variant = cfg.variant
     if variant == "auto":
-        variant = _auto_variant(cfg.policy)
+        variant = auto_variant(cfg.policy)
     setup = cfg.load(variant)
     for note in setup.notes:
         print(note)
@@ -267,24 +211,6 @@ def _run(cfg: NavigateConfig, t_start: float) -> int:
         f"{result.seconds_per_step:.2f} s per step; loading {t_load:.1f} s, total {wall:.1f} s"
     )
     return 0
-
-
-def _auto_variant(policy: Path | None) -> str:
-    """The variant the given policy was trained for; without one, the method's own variant
-    (HNR lookahead) when its policy is shipped, else single-view."""
-    from vln_policy.checkpoints import load_policy_checkpoint
-    from vln_policy.cli.common import default_policy_path
-
-    path = policy
-    if path is None:
-        path = next(
-            (p for p in map(default_policy_path, ("hnr_lookahead", "single_view")) if p.is_file()),
-            None,
-        )
-    if path is not None and Path(path).is_file():
-        _, meta = load_policy_checkpoint(path)
-        return meta.get("agent", {}).get("variant", "single_view")
-    return "single_view"
 
 
 if __name__ == "__main__":
