@@ -5,7 +5,8 @@
 # Every step resumes where a killed run stopped (the generator keeps each finished house, the
 # atlas builds only missing or stale entries, the trainings continue from their checkpoints),
 # so running the script again continues the chain. Variables (defaults in brackets):
-#   DATA [runs/vln_data_v2]  ATLAS [runs/atlas_nav]  OUT [runs/pol_v2]
+#   DATA [assets/episodes_v2: the shipped training set; another folder is generated first]
+#   ATLAS [runs/atlas_nav]  OUT [runs/pol_v2]
 #   VARIANTS ["single_view gt_lookahead"]  SEEDS ["0 1 2"]  ITERATIONS [1250]
 #   BATCH [8 per rank: 16 episodes per iteration, 20,000 episodes in 1,250 iterations]
 #   NPROC [2]  HNR [assets/hnr/hnr_small_v3.pt, for VARIANTS containing hnr_lookahead]
@@ -15,7 +16,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
-DATA=${DATA:-runs/vln_data_v2}
+DATA=${DATA:-assets/episodes_v2}
 ATLAS=${ATLAS:-runs/atlas_nav}
 OUT=${OUT:-runs/pol_v2}
 VARIANTS=${VARIANTS:-single_view gt_lookahead}
@@ -39,11 +40,12 @@ if [ ! -f "$DATA/train.json.gz" ]; then
 fi
 
 # 2. the feature atlas of those houses at the policies' 112 px (embedding and view_depth for
-#    every variant; grid, depth and rgb_points for the HNR variant's feature cloud)
-log "atlas -> $ATLAS"
+#    every variant; grid, depth and rgb_points only for the HNR variant's feature cloud)
+stores=(embedding view_depth)
+case " $VARIANTS " in *" hnr_lookahead "*) stores+=(grid depth rgb_points) ;; esac
+log "atlas (${stores[*]}) -> $ATLAS"
 "$BIN/hnr-atlas" --houses "$DATA"/houses/house_s2??_r6.json --seeds "" --resolution 112 \
-  --stores embedding grid depth rgb_points view_depth --clip "$CLIP" --out "$ATLAS" \
-  --workers "$NPROC" --no-progress
+  --stores "${stores[@]}" --clip "$CLIP" --out "$ATLAS" --workers "$NPROC" --no-progress
 
 # 3. the policies: imitation with DAgger on the atlas, graph-level moves, instruction-map
 #    matching; evaluation (vln-eval) renders live and never reads the atlas

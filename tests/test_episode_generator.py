@@ -303,6 +303,33 @@ def test_shipped_val_unseen_v2_needs_lookahead_and_matches_its_houses():
         assert np.linalg.norm(end[:2] - ep.goal_position[:2]) <= 0.4
 
 
+def test_shipped_train_v2_is_at_scale_and_disjoint_from_every_evaluation_set():
+    """The training set of the policies at scale: 20,400 episodes (6,800 paths x 3
+    instructions) in 40 fresh houses, targets hidden as in val_unseen v2, no house shared with
+    val_unseen (v1, v2), HNR's pre-training or hnr-eval's houses."""
+    from hnr_taichi.pretrain import PretrainConfig
+    from hnr_taichi.world import assets_dir
+
+    d = assets_dir() / "episodes_v2"
+    eps = read_episodes(d / "train.json.gz")
+    manifest = json.loads((d / "train_manifest.json").read_text())
+    paths = {e.trajectory_id for e in eps}
+    scenes = {e.scene_id for e in eps}
+    assert len(eps) >= 20_000 and len(paths) == 6800 and len(scenes) == 40
+    assert manifest["generator_config"]["hidden_targets"] is True
+    assert manifest["stats"]["episodes"] == len(eps) and manifest["stats"]["failed_paths"] == 0
+    seeds = set(manifest["house_seeds"])
+    held_out = set(json.loads((d / "val_unseen_manifest.json").read_text())["house_seeds"])
+    v1 = json.loads((assets_dir() / "episodes" / "val_unseen_manifest.json").read_text())
+    assert not seeds & held_out and not seeds & set(v1["house_seeds"])
+    assert not seeds & set(PretrainConfig().house_seeds()) and not seeds & set(range(2000, 2080))
+    assert not seeds & set(range(5000, 5006))  # hnr-eval's held-out houses
+    assert max(seeds) < 1_000_000  # the CLIP's houses are 1,000,000 and up
+    assert all((d / "houses" / f"{scene}.json").is_file() for scene in scenes)
+    gts = read_ground_truth(d / "train_gt.json.gz")
+    assert set(eps.ids) == set(gts.records)
+
+
 def test_house_cache_resumes_and_regenerates_what_changed(
     tmp_path, world, split, monkeypatch, caplog
 ):
