@@ -123,6 +123,18 @@ def trim_jsonl(path: str | os.PathLike[str], keep: Callable[[dict[str, Any]], bo
     return dropped
 
 
+def read_json(path: str | os.PathLike[str], name: str, what: str) -> Any:
+    """The parsed JSON file at ``path``; ValueError naming the argument ``name`` when it is not
+    an existing file (``what`` says which kind, e.g. "house spec .json") or not valid JSON."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{name}: expected an existing {what}, got {str(p)!r}")
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{name}: expected valid JSON in {str(p)!r}: {exc}") from exc
+
+
 def file_sha256(path: str | os.PathLike[str]) -> str:
     """Hex SHA-256 of a file's bytes, read in 1 MiB chunks."""
     h = hashlib.sha256()

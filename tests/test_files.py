@@ -25,3 +25,17 @@ def test_bad_mode():
     with pytest.raises(ValueError, match="mode: expected 'wb' or 'w'"):
         with atomic_open("x", "a"):
             pass
+
+
+def test_read_json_names_the_argument(tmp_path):
+    from hnr_taichi.files import read_json
+
+    good = tmp_path / "a.json"
+    good.write_text('{"x": 1}')
+    assert read_json(good, "path", "catalog JSON file") == {"x": 1}
+    with pytest.raises(ValueError, match="templates: expected an existing template JSON file"):
+        read_json(tmp_path / "missing.json", "templates", "template JSON file")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    with pytest.raises(ValueError, match="path: expected valid JSON in"):
+        read_json(bad, "path", "house spec .json")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from functools import lru_cache
@@ -10,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from hnr_taichi.assets import assets_dir
+from hnr_taichi.files import read_json
 from hnr_taichi.world.furniture import FURNITURE_SHAPES
 
 __all__ = ["ROOM_TYPES", "Catalog", "Category", "load_catalog"]
@@ -118,13 +118,7 @@ class Catalog:
 
 @lru_cache(maxsize=8)
 def _load_cached(path: str) -> Catalog:
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"path: expected an existing catalog JSON file, got {path!r}")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"path: expected valid JSON in {path!r}: {exc}") from exc
+    data = read_json(path, "path", "catalog JSON file")
     cat = Catalog.from_dict(data, source=path)
     logger.debug("catalog %s: %d categories", path, len(cat.categories))
     return cat

@@ -45,7 +45,7 @@ from hnr_taichi.world.house_spec import WALL_HEIGHT as WALL_HEIGHT
 from hnr_taichi.world.house_spec import WALL_THICKNESS as WALL_THICKNESS
 from hnr_taichi.world.house_spec import _polys_overlap as _polys_overlap
 
-from ..files import atomic_write_bytes, atomic_write_json, file_sha256
+from ..files import atomic_write_bytes, atomic_write_json, file_sha256, read_json
 
 __all__ = [
     "Door",
@@ -83,14 +83,7 @@ def save_house(
 
 def load_house_spec(path: str | Path) -> HouseSpec:
     """Read a house spec JSON file."""
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"path: expected an existing house spec .json, got {str(p)!r}")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"path: expected valid JSON in {str(p)!r}: {exc}") from exc
-    return HouseSpec.from_dict(data)
+    return HouseSpec.from_dict(read_json(path, "path", "house spec .json"))
 
 
 def default_cache_dir() -> Path:

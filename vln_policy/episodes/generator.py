@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from hnr_taichi.files import atomic_write_bytes
+from hnr_taichi.files import atomic_write_bytes, read_json
 from hnr_taichi.geometry import wrap_angle
 from hnr_taichi.world import HouseObject, World, assets_dir, load_house_spec
 from vln_policy.episodes.r2r import ACTIONS, Episode, Goal, GroundTruth
@@ -174,13 +174,7 @@ class InstructionTemplates:
 def load_templates(path: str | Path | None = None) -> InstructionTemplates:
     """Read the instruction templates (default ``assets/instruction_templates.json``)."""
     p = Path(path) if path is not None else assets_dir() / "instruction_templates.json"
-    if not p.is_file():
-        raise ValueError(f"templates: expected an existing template JSON file, got {str(p)!r}")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"templates: expected valid JSON in {str(p)!r}: {exc}") from exc
-    return InstructionTemplates(data, str(p))
+    return InstructionTemplates(read_json(p, "templates", "template JSON file"), str(p))
 
 
 # --------------------------------------------------------------------------------------------
