@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from helpers import HOUSE, policy_train_config
@@ -89,3 +90,34 @@ def test_waypoint_training_reports_recall(policy_train_files, tmp_path):
     assert (
         json.loads((tmp_path / "wp" / "metrics.json").read_text())["n_total"] == metrics["n_total"]
     )
+
+
+@pytest.mark.parametrize(
+    "n, batch, world", [(20, 4, 2), (23, 4, 2), (7, 3, 1), (5, 8, 1), (3, 2, 2)]
+)
+def test_epoch_picks_show_every_episode_once_per_pass(n, batch, world):
+    from vln_policy.train import epoch_picks
+
+    per_rank = min(batch, max(n // world, 1))
+    per_pass = n // (per_rank * world)
+    seen = []
+    for it in range(per_pass):
+        picks = [epoch_picks(n, batch, it, r, world, seed=3) for r in range(world)]
+        assert all(len(p) == per_rank for p in picks)
+        seen += [int(i) for p in picks for i in p]
+    assert len(seen) == len(set(seen)) == per_pass * per_rank * world
+    assert set(seen) <= set(range(n))
+    # deterministic (resume picks what the uninterrupted run would) and reshuffled next pass
+    again = epoch_picks(n, batch, 0, 0, world, seed=3)
+    assert np.array_equal(again, epoch_picks(n, batch, 0, 0, world, seed=3))
+    if per_pass * per_rank * world == n and n > 4:
+        nxt = [int(i) for r in range(world) for i in epoch_picks(n, batch, per_pass, r, world, 3)]
+        first = [int(i) for r in range(world) for i in epoch_picks(n, batch, 0, r, world, 3)]
+        assert nxt != first
+
+
+def test_epoch_picks_refuse_a_rank_outside_the_world():
+    from vln_policy.train import epoch_picks
+
+    with pytest.raises(ValueError, match="rank"):
+        epoch_picks(10, 2, 0, 2, 2, seed=0)

@@ -187,6 +187,35 @@ class PolicyTrainConfig:
         return self.teacher_start + f * (self.teacher_end - self.teacher_start)
 
 
+def epoch_picks(
+    n_episodes: int, batch_size: int, iteration: int, rank: int, world_size: int, seed: int
+) -> np.ndarray:
+    """The episode indices rank ``rank`` trains on at ``iteration``: passes over the set.
+
+    Each pass is a permutation of all episodes (seeded by ``seed`` and the pass number); the
+    iterations walk through it in global batches of ``batch_size * world_size``, rank ``r``
+    taking the ``r``-th slice, so one pass shows every episode once across the ranks. A global
+    batch never straddles two passes (the last ``n_episodes % global`` episodes of a pass are
+    left to the next one's shuffle). Deterministic in its arguments, so a resumed run picks
+    what the uninterrupted one would have.
+    """
+    n_episodes = checks.integer("n_episodes", n_episodes, minimum=1)
+    world_size = checks.integer("world_size", world_size, minimum=1)
+    rank = checks.integer("rank", rank, minimum=0, maximum=world_size - 1)
+    batch_size = checks.integer("batch_size", batch_size, minimum=1)
+    iteration = checks.integer("iteration", iteration, minimum=0)
+    per_rank = min(batch_size, max(n_episodes // world_size, 1))
+    global_batch = per_rank * world_size
+    if global_batch > n_episodes:  # fewer episodes than ranks: each rank draws its own
+        rng = np.random.default_rng(_seed(seed, iteration, rank))
+        return rng.choice(n_episodes, size=min(batch_size, n_episodes), replace=False)
+    per_pass = n_episodes // global_batch
+    epoch, k = divmod(iteration, per_pass)
+    order = np.random.default_rng(_seed(seed, epoch, 7)).permutation(n_episodes)
+    start = k * global_batch + rank * per_rank
+    return order[start : start + per_rank]
+
+
 def _run_config(config: Any, **resolved: Any) -> dict[str, Any]:
     """What ``config.json`` holds: the config, its class name and what the run resolved."""
     return {"config": dataclasses.asdict(config), "config_type": type(config).__name__, **resolved}
@@ -383,8 +412,9 @@ def train_policy(
     )
     while iteration < cfg.iterations:
         t0 = time.perf_counter()
-        rng = np.random.default_rng(_seed(cfg.seed, iteration, dist.rank))
-        picks = rng.choice(len(ep_list), size=min(cfg.batch_size, len(ep_list)), replace=False)
+        picks = epoch_picks(
+            len(ep_list), cfg.batch_size, iteration, dist.rank, dist.world_size, cfg.seed
+        )
         envs = []
         for k in picks.tolist():
             ep = ep_list[k]
