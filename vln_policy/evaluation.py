@@ -13,7 +13,9 @@
 - Tables: `markdown_table`, `paired_table`, `instruction_table` (rows in `display_order`);
   `write_report` writes ``results.json``, ``results.md`` and ``results.png``.
 - Merging: `combine_rows` (the shards of one configuration), `merge_reports` (one report from
-  several runs' ``results.json``, every summary recomputed).
+  several runs' ``results.json``, every summary recomputed), `pool_seed_rows` (one row per
+  configuration from the rows of its training seeds, "X s0", "X s1", ...: the seeds' mean
+  per episode; ``--pool-seeds``, whose differences use the pooled rows).
 
 Every interval resamples *paths*, not episodes: the paraphrased instructions of one path
 (episodes sharing ``(scene_id, trajectory_id)``) share their outcome, so the path is the unit
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +56,7 @@ __all__ = [
     "merge_reports",
     "paired_differences",
     "paired_table",
+    "pool_seed_rows",
     "run_configuration",
     "select_episodes",
     "write_report",
@@ -62,6 +66,9 @@ logger = logging.getLogger(__name__)
 
 SWAP_SUFFIX = " (swapped instructions)"
 """Appended to the label of a configuration run with swapped instructions."""
+
+SEED_LABEL = re.compile(r"^(?P<base>.+) s(?P<seed>\d+)$")
+"""A row label of one training seed of a configuration, "<base> s<seed>" (``--pool-seeds``)."""
 
 
 @dataclass(frozen=True)
@@ -435,16 +442,40 @@ def is_skipped(reason: str) -> bool:
     return reason.startswith("no donor instruction")
 
 
+def _difference_rows(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """The rows of ``report`` its differences are computed on: those named in
+    ``report["difference_rows"]``, in that order (every row of a name, in report order), or
+    all its ``configurations`` when it has no such list."""
+    rows = report["configurations"]
+    names = report.get("difference_rows")
+    if names is None:
+        return rows
+    by_name: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by_name.setdefault(str(r["name"]), []).append(r)
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise ValueError(
+            f"difference_rows: expected names of configurations, got {missing!r} (not rows of "
+            "the report)"
+        )
+    return [r for n in dict.fromkeys(names) for r in by_name[n]]
+
+
 def write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: int) -> None:
     """``out/results.json``, ``out/results.md`` and the plot ``out/results.png`` (atomic), and
     the table on stdout: ``report`` gets the `paired_differences` and
-    `instruction_differences` of its ``configurations`` (``n_bootstrap`` resamples); ``source``
-    is the episode file's name in the markdown title."""
+    `instruction_differences` (``n_bootstrap`` resamples) of the rows named in its
+    ``difference_rows`` (in that order, so the first true-instruction one is the baseline;
+    `merge_reports` with ``pool_seeds``), or of all its ``configurations`` without that list;
+    the main table shows all ``configurations``. ``source`` is the episode file's name in the
+    markdown title."""
     from hnr_taichi.files import atomic_write_bytes, atomic_write_json
 
     rows = report["configurations"]
-    report["paired_differences"] = paired_differences(rows, n_bootstrap)
-    report["instruction_differences"] = instruction_differences(rows, n_bootstrap)
+    diff_rows = _difference_rows(report)
+    report["paired_differences"] = paired_differences(diff_rows, n_bootstrap)
+    report["instruction_differences"] = instruction_differences(diff_rows, n_bootstrap)
     atomic_write_json(out / "results.json", report, indent=2)
     table = markdown_table(rows)
     paired = paired_table(report["paired_differences"])
@@ -460,6 +491,13 @@ def write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: in
         f"Means with 95 % bootstrap intervals ({unit}); OSR, SR, SPL, nDTW, SDTW in %; TL, NE "
         "in m; failed and skipped episodes are excluded from the means.\n\n" + table
     )
+    if "difference_rows" in report:
+        md += (
+            '\nRows "X (seeds a, b, ...)" pool the training seeds "X sa", "X sb", ...: every '
+            "metric is the seeds' mean per episode, on the episodes every seed completed, and "
+            "the intervals resample paths. The differences below are those of the pooled rows "
+            "(and of the rows without seeds).\n"
+        )
     if paired:
         md += (
             "\nPaired differences on the episodes both configurations completed (95 % paired "
@@ -565,17 +603,174 @@ def combine_rows(
     return row
 
 
-def merge_reports(folders: Sequence[Path | str], n_bootstrap: int = 1000) -> dict[str, Any]:
+def _summary_of_records(
+    records: list[dict[str, Any]], excluded: list[vm.EpisodeFailure], n_bootstrap: int
+) -> dict[str, Any]:
+    """`vm.summarize_table` of per-episode records whose metrics may be fractions (the mean of
+    several seeds), with the path bootstrap when every record has its path, as a dict."""
+    import numpy as np
+
+    paths = _paths_of(records)
+    clusters = None if paths is None else [paths[str(e["episode_id"])] for e in records]
+    table = np.array([[e[k] for k in vm.METRIC_NAMES] for e in records], dtype=np.float64)
+    return vm.summarize_table(table, excluded, n_bootstrap, clusters=clusters).as_dict()
+
+
+def _seed_groups(
+    rows: list[dict[str, Any]],
+) -> dict[tuple[str, str], list[tuple[int, dict[str, Any]]]]:
+    """(base label, instruction mode) -> [(seed, row)] of the rows labelled "<base> s<seed>"
+    (without the swapped-instructions suffix), in report order."""
+    groups: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]] = {}
+    for r in rows:
+        m = SEED_LABEL.match(_base_name(r))
+        if m is not None:
+            key = (m["base"], _instructions(r))
+            groups.setdefault(key, []).append((int(m["seed"]), r))
+    return groups
+
+
+def _pool_group(
+    base: str, mode: str, members: list[tuple[int, dict[str, Any]]], n_bootstrap: int
+) -> dict[str, Any]:
+    """The pooled row of one configuration's seed rows ``members`` (distinct seeds, sorted)."""
+    seeds = [s for s, _ in members]
+    rows = [r for _, r in members]
+    seed_text = ", ".join(map(str, seeds))
+    name = f"{base} (seeds {seed_text})" + (SWAP_SUFFIX if mode == "swapped" else "")
+    swaps = [r.get("instruction_swap") for r in rows]
+    settings = {(sw["seed"], sw["min_goal_distance_m"]) if sw is not None else None for sw in swaps}
+    if len(settings) > 1:
+        raise ValueError(
+            f"--pool-seeds: the seeds of {name!r} used different instruction swaps (seed, min "
+            f"goal distance): {sorted(map(str, settings))}"
+        )
+    done = [{str(e["episode_id"]): e for e in r["episodes"] if "sr" in e} for r in rows]
+    failed = [
+        {str(f["episode_id"]): str(f["reason"]) for f in r["summary"]["excluded"]} for r in rows
+    ]
+    all_ids = list(dict.fromkeys(k for d, f in zip(done, failed, strict=True) for k in (*d, *f)))
+    records: list[dict[str, Any]] = []
+    excluded: list[vm.EpisodeFailure] = []
+    n_partial = 0
+    for eid in all_ids:
+        missing = [k for k, d in enumerate(done) if eid not in d]
+        if not missing:
+            first = done[0][eid]
+            rec: dict[str, Any] = {"episode_id": first["episode_id"]}
+            if _record_path(first) is not None:
+                rec.update(scene_id=first["scene_id"], trajectory_id=first["trajectory_id"])
+            for k in vm.METRIC_NAMES:
+                rec[k] = sum(float(d[eid][k]) for d in done) / len(done)
+            records.append(rec)
+            continue
+        reasons = [failed[k].get(eid, "not run") for k in missing]
+        if len(missing) == len(rows) and len(set(reasons)) == 1:
+            reason = reasons[0]  # excluded by every seed alike (e.g. skipped: no donor)
+        else:
+            n_partial += int(len(missing) < len(rows))
+            which = ", ".join(str(seeds[k]) for k in missing)
+            reason = f"not completed by seed {which}: {reasons[0]}"
+        excluded.append(vm.EpisodeFailure(eid, reason))
+    decisions = sum(int(r["n_decisions"]) for r in rows)
+    seconds = sum(float(r["seconds_per_step"]) * int(r["n_decisions"]) for r in rows)
+    notes = [
+        f"the mean of seeds {seed_text} ({', '.join(repr(r['name']) for r in rows)}) per "
+        "episode (SR and OSR become the fraction of seeds that succeeded), intervals "
+        "resampling paths",
+        f"{len(excluded)} episodes excluded, not completed by every seed ({n_partial} of them "
+        "completed by some seeds)"
+        if excluded
+        else "every seed completed every episode",
+    ]
+    row: dict[str, Any] = {"name": name}
+    for key in ("variant", "candidate_only"):
+        values = {r.get(key) for r in rows}
+        row[key] = values.pop() if len(values) == 1 else None
+    row.update(
+        instructions=mode,
+        pooled_from=[r["name"] for r in rows],
+        seeds=seeds,
+        notes=notes,
+        summary=_summary_of_records(records, excluded, n_bootstrap),
+        seconds_per_step=seconds / max(1, decisions),
+        n_decisions=decisions,
+        episodes=records,
+    )
+    if swaps[0] is not None:
+        kept = {str(e["episode_id"]) for e in records}
+        donors: dict[str, str] = {}
+        skipped: dict[str, str] = {}
+        for sw in swaps:
+            donors.update({k: v for k, v in sw["donors"].items() if k in kept})
+            skipped.update(sw["skipped"])
+        row["instruction_swap"] = {**swaps[0], "donors": donors, "skipped": skipped}
+    return row
+
+
+def pool_seed_rows(rows: list[dict[str, Any]], n_bootstrap: int = 1000) -> list[dict[str, Any]]:
+    """``--pool-seeds``: one row per configuration trained with several seeds, from its rows
+    labelled "<base> s<seed>" (the swapped-instruction ones, "<base> s<seed> (swapped
+    instructions)", pooled apart), a group of at least two seeds making a row "<base> (seeds
+    0, 1, 2)" (plus the swapped suffix). Its per-episode records are the seeds' mean of every
+    metric (SR and OSR become fractions in [0, 1]) on the episodes every seed completed; the
+    others are excluded (its notes count them); its summary is `vm.aggregate`'s on those
+    records with the path bootstrap (``n_bootstrap`` resamples), its seconds per step the
+    seeds' mean weighted by their decisions. It records ``pooled_from`` (the seed rows'
+    names), ``seeds`` and the instruction swap settings.
+
+    Returns:
+        The pooled rows, in the order of their groups' first rows in ``rows``.
+
+    Raises:
+        ValueError: two rows of one seed of a configuration, seeds with different instruction
+            swaps, or a pooled name that is already a row's (the messages name
+            ``--pool-seeds``).
+    """
+    n_bootstrap = checks.integer("n_bootstrap", n_bootstrap, minimum=1, wrong_type=ValueError)
+    names = {str(r["name"]) for r in rows}
+    out = []
+    for (base, mode), members in _seed_groups(rows).items():
+        seeds = [s for s, _ in members]
+        dup = sorted({s for s in seeds if seeds.count(s) > 1})
+        if dup:
+            label = f"{base} s{dup[0]}" + (SWAP_SUFFIX if mode == "swapped" else "")
+            raise ValueError(
+                f"--pool-seeds: expected one row per seed of {base!r} ({mode} instructions), got "
+                f"seed {dup[0]} {seeds.count(dup[0])} times (rows named {label!r} from separate "
+                "runs; give each checkpoint its own --label)"
+            )
+        if len(members) < 2:
+            continue
+        row = _pool_group(base, mode, sorted(members, key=lambda m: m[0]), n_bootstrap)
+        if row["name"] in names:
+            raise ValueError(
+                f"--pool-seeds: the pooled row {row['name']!r} has the name of a merged row"
+            )
+        out.append(row)
+    return out
+
+
+def merge_reports(
+    folders: Sequence[Path | str], n_bootstrap: int = 1000, pool_seeds: bool = False
+) -> dict[str, Any]:
     """``vln-eval --merge``: one report from the ``DIR/results.json`` of several runs (same
     episode file), for `write_report`; rows of the same configuration from ``--shard`` runs are
     combined into one (`combine_rows`); every summary is recomputed with the path bootstrap
     (``n_bootstrap`` resamples).
 
+    With ``pool_seeds`` (``--pool-seeds``) the rows of each configuration's training seeds
+    ("X s0", "X s1", ...) are pooled (`pool_seed_rows`): the report's ``configurations`` are
+    the merged rows followed by the pooled rows, and its ``difference_rows`` name the rows
+    `write_report` computes the differences on: the pooled rows, then the rows that were not
+    pooled (without a seed, or a configuration's only seed), so the first pooled
+    true-instruction row is the paired baseline.
+
     Raises:
         FileNotFoundError: a folder without results.json.
         ValueError: a results.json that is not vln-eval's, runs on different episode files, or
             shards of one configuration with different instruction swaps (the messages name
-            ``--merge``).
+            ``--merge``); seed rows that cannot be pooled (`pool_seed_rows`).
     """
     rows: list[dict[str, Any]] = []
     sources, n_eps, notes, seconds = set(), set(), [], 0.0
@@ -617,6 +812,14 @@ def merge_reports(folders: Sequence[Path | str], n_bootstrap: int = 1000) -> dic
                 f"{r['name']}: its episodes' paths are neither in its report nor in {source}: "
                 "its intervals resample episodes, not paths"
             )
+    difference_rows = None
+    if pool_seeds:
+        pooled = pool_seed_rows(rows, n_bootstrap)
+        in_pool = {n for p in pooled for n in p["pooled_from"]}
+        difference_rows = [p["name"] for p in pooled]
+        difference_rows += [r["name"] for r in rows if r["name"] not in in_pool]
+        notes.extend(_pool_notes(rows, pooled))
+        rows = rows + pooled
     notes = list(dict.fromkeys(notes))
     modes = sorted({_instructions(r) for r in rows})
     report = {
@@ -631,4 +834,31 @@ def merge_reports(folders: Sequence[Path | str], n_bootstrap: int = 1000) -> dic
         "configurations": rows,
         "seconds": seconds,
     }
+    if difference_rows is not None:
+        report["difference_rows"] = list(dict.fromkeys(difference_rows))
     return report
+
+
+def _pool_notes(rows: list[dict[str, Any]], pooled: list[dict[str, Any]]) -> list[str]:
+    """The report notes of ``--pool-seeds``: what was pooled, seed rows left alone, and
+    configurations whose true and swapped rows pool different seeds (not paired)."""
+    notes = [
+        f"--pool-seeds: {len(pooled)} pooled rows (the seeds' mean per episode); paired and "
+        "instruction differences use the pooled rows and the rows without seeds"
+    ]
+    seeds_of: dict[tuple[str, str], list[int]] = {}
+    for (base, mode), members in _seed_groups(rows).items():
+        seeds_of[(base, mode)] = sorted(s for s, _ in members)
+        if len(members) == 1:
+            notes.append(
+                f"--pool-seeds: {members[0][1]['name']!r} is the only seed of {base!r} "
+                f"({mode} instructions): not pooled"
+            )
+    for (base, mode), seeds in seeds_of.items():
+        other = seeds_of.get((base, "true"))
+        if mode == "swapped" and other is not None and other != seeds and len(seeds) > 1:
+            notes.append(
+                f"--pool-seeds: {base!r} has seeds {other} with true and {seeds} with swapped "
+                "instructions: its pooled rows are not paired (swapped minus true)"
+            )
+    return notes

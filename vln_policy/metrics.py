@@ -516,11 +516,6 @@ def aggregate(
         if res.episode_id in seen:
             raise ValueError(f"results[{k}]: duplicate episode_id {res.episode_id!r}")
         seen.add(res.episode_id)
-    for f in excluded:
-        logger.warning("episode %s excluded from the means: %s", f.episode_id, f.reason)
-    n_total = len(valid) + len(excluded)
-    clusters: list[Hashable] | None = None
-    unit, n_paths = "episode", None
     if paths is not None:
         missing = [m.episode_id for m in valid if m.episode_id not in paths]
         if missing:
@@ -528,29 +523,56 @@ def aggregate(
                 f"paths: expected the path of every valid episode, missing {missing[:5]!r}"
                 + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
             )
-        clusters = [paths[m.episode_id] for m in valid]
+    table = np.array([[getattr(m, k) for k in METRIC_NAMES] for m in valid], dtype=np.float64)
+    clusters = None if paths is None else [paths[m.episode_id] for m in valid]
+    return summarize_table(table, excluded, n_bootstrap, confidence, seed, clusters)
+
+
+def summarize_table(
+    table: np.ndarray,
+    excluded: Sequence[EpisodeFailure] = (),
+    n_bootstrap: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    clusters: Sequence[Hashable] | None = None,
+) -> MetricsSummary:
+    """`aggregate`'s summary of a ``[n_valid, len(METRIC_NAMES)]`` table of per-episode
+    metrics, which may be means over several runs (an SR of 2/3 when two of three training
+    seeds succeed); ``clusters`` (one path key per row, or None) makes the bootstrap resample
+    paths."""
+    table = np.asarray(table, dtype=np.float64).reshape(-1, len(METRIC_NAMES))
+    excluded = tuple(excluded)
+    for f in excluded:
+        logger.warning("episode %s excluded from the means: %s", f.episode_id, f.reason)
+    n_total = len(table) + len(excluded)
+    unit, n_paths = "episode", None
+    if clusters is not None:
+        clusters = list(clusters)
+        if len(clusters) != len(table):
+            raise ValueError(
+                f"clusters: expected one path per valid episode ({len(table)}), got {len(clusters)}"
+            )
         unit, n_paths = "path", len(set(clusters))
-    if not valid:
+    if len(table) == 0:
         logger.warning("no valid episode among %d: metrics left empty", n_total)
         return MetricsSummary(
             n_episodes=n_total,
             n_valid=0,
-            excluded=tuple(excluded),
+            excluded=excluded,
             confidence=confidence,
             n_bootstrap=n_bootstrap,
             bootstrap_unit=unit,
             n_paths=n_paths,
         )
-    table = np.array([[getattr(m, k) for k in METRIC_NAMES] for m in valid], dtype=np.float64)
     rng = np.random.default_rng(seed)
     bounds = bootstrap_ci(table, n_bootstrap, confidence, rng, clusters)
     means = table.mean(axis=0)
     return MetricsSummary(
         n_episodes=n_total,
-        n_valid=len(valid),
+        n_valid=len(table),
         mean={k: float(means[i]) for i, k in enumerate(METRIC_NAMES)},
         ci={k: (float(bounds[i, 0]), float(bounds[i, 1])) for i, k in enumerate(METRIC_NAMES)},
-        excluded=tuple(excluded),
+        excluded=excluded,
         confidence=confidence,
         n_bootstrap=n_bootstrap,
         bootstrap_unit=unit,

@@ -28,6 +28,14 @@ differences (the same episodes, resampled together) of every configuration again
 first one with the same instructions, and swapped minus true for every configuration run
 both ways.
 
+Training seeds: label the run of each seed's checkpoint "<configuration> s<seed>" (e.g.
+``--label "single_view s0"``) and merge with ``--pool-seeds``: the report keeps the per-seed
+rows and adds one row "<configuration> (seeds 0, 1, 2)" per configuration with two or more
+seeds, every metric the seeds' mean per episode (SR a fraction of seeds), on the episodes
+every seed completed, its intervals resampling paths. Paired differences and swapped minus
+true are computed on the pooled rows (and on rows without seeds, e.g. a baseline run once):
+the first pooled true-instruction row is the baseline.
+
 Examples::
 
     vln-eval --limit 20
@@ -37,6 +45,11 @@ Examples::
     vln-eval --merge outputs/eval_sv outputs/eval_hnr --out outputs/eval
     vln-eval --variants single_view --instructions swapped --out outputs/eval_sv_swapped
     vln-eval --merge outputs/eval_sv outputs/eval_sv_swapped --out outputs/eval_instructions
+    vln-eval --variants single_view --policy ckpt_s0.pt --label "single_view s0" \
+        --instructions both --out outputs/eval_sv_s0
+    vln-eval --merge outputs/eval_sv_s0 outputs/eval_sv_s1 outputs/eval_sv_s2 \
+        outputs/eval_gt_s0 outputs/eval_gt_s1 outputs/eval_gt_s2 --pool-seeds \
+        --out outputs/eval_pooled
     vln-eval --episodes mine.json.gz --scenes-dir my_meshes/ --up y --variants single_view
 
 Episode files from elsewhere: ``--scenes-dir`` loads each episode's scene from a folder of mesh
@@ -97,6 +110,7 @@ from vln_policy.evaluation import (
     merge_reports,
     paired_differences,
     paired_table,
+    pool_seed_rows,
     run_configuration,
     select_episodes,
     write_report,
@@ -121,6 +135,7 @@ __all__ = [
     "markdown_table",
     "paired_differences",
     "paired_table",
+    "pool_seed_rows",
 ]
 
 PROG = "vln-eval"
@@ -157,7 +172,9 @@ class EvalConfig(ModelOptions, SceneOptions):
     cannot run are reported as failed and excluded.
 
     Parallel runs: --shard I/N runs every N-th episode; --merge DIR ... combines earlier runs'
-    DIR/results.json into one report (no episode is run).
+    DIR/results.json into one report (no episode is run). Training seeds: with --pool-seeds
+    the merge pools the rows labelled "X s0", "X s1", ... into "X (seeds 0, 1)" (the seeds'
+    mean per episode) and computes the differences on the pooled rows.
 
     Instruction use: --instructions swapped gives every episode another path's instruction from
     the same house (the row label gets "(swapped instructions)"); both runs each configuration
@@ -177,6 +194,7 @@ class EvalConfig(ModelOptions, SceneOptions):
     swap_min_goal_distance: Metres = DEFAULT_MIN_GOAL_DISTANCE  # donor goal > M m away (straight)
     n_bootstrap: int = 1000  # bootstrap resamples (of paths)
     merge: Folders = None  # merge the DIR/results.json of earlier runs (no episode is run)
+    pool_seeds: Flag = False  # with --merge: pool rows "X s0", "X s1", ... per episode
     out: Path = Path("outputs/eval")  # output folder
     quiet: Flag = False  # no progress bar
     verbose: Annotated[Flag, tyro.conf.arg(aliases=("-v",))] = False  # debug logging
@@ -221,6 +239,11 @@ class EvalConfig(ModelOptions, SceneOptions):
                         f"--merge: expected {Path(d) / 'results.json'} (a vln-eval output), "
                         "not found"
                     )
+        elif self.pool_seeds:
+            raise ValueError(
+                "--pool-seeds: expected --merge DIR ... (it pools the seed rows of earlier "
+                "runs), got no --merge"
+            )
 
     def swap_config(self) -> SwapConfig:
         """`SwapConfig` from ``--swap-seed`` and ``--swap-min-goal-distance`` (errors name the
@@ -387,7 +410,7 @@ def _parse_shard(text: str) -> tuple[int, int]:
 
 def _merge(args: EvalConfig) -> int:
     """``--merge``: `merge_reports` of the ``--merge`` folders, written to ``--out``."""
-    report = merge_reports(args.merge, args.n_bootstrap)
+    report = merge_reports(args.merge, args.n_bootstrap, pool_seeds=args.pool_seeds)
     source = Path(str(report["episodes_file"])).name
     write_report(args.out, report, source, args.n_bootstrap)
     return 0
