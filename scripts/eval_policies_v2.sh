@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# The evaluation of the policies trained by scripts/train_policies_v2.sh, on the version-2
+# val_unseen set (300 paths in 10 held-out houses), rendered live (never the atlas), with the
+# shipped waypoint predictor's candidates; every policy with its own and with swapped
+# instructions; one row per training seed, then the seeds pooled (vln-eval --pool-seeds).
+#
+# Each (variant, seed) runs in SHARDS processes (every SHARDS-th episode); a finished shard
+# (its results.json) is kept, so running the script again continues. Variables [defaults]:
+#   RUNS [runs/pol_v2: the training runs, <variant>_s<seed>/policy.pt]  OUT [runs/eval_v2]
+#   VARIANTS ["single_view gt_lookahead"]  SEEDS ["0 1 2"]  SHARDS [2]  LIMIT [all episodes]
+#   INSTRUCTIONS [both]  HNR [assets/hnr/hnr_small_v3.pt]
+#   HNR_POLICY [gt_lookahead: hnr_lookahead runs the <HNR_POLICY>_s<seed> policy on HNR's
+#   predicted features]
+# Example:
+#   VARIANTS=single_view SEEDS=0 LIMIT=60 bash scripts/eval_policies_v2.sh   # a quick look
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin}
+RUNS=${RUNS:-runs/pol_v2}
+OUT=${OUT:-runs/eval_v2}
+VARIANTS=${VARIANTS:-single_view gt_lookahead}
+SEEDS=${SEEDS:-0 1 2}
+SHARDS=${SHARDS:-2}
+LIMIT=${LIMIT:-}
+INSTRUCTIONS=${INSTRUCTIONS:-both}
+HNR=${HNR:-assets/hnr/hnr_small_v3.pt}
+HNR_POLICY=${HNR_POLICY:-gt_lookahead}
+EPISODES=assets/episodes_v2/val_unseen.json.gz
+export OMP_NUM_THREADS=1
+mkdir -p "$OUT"
+
+log() { echo "[$(date -u +%H:%M:%S)] $*"; }
+
+folders=()
+for seed in $SEEDS; do
+  for variant in $VARIANTS; do
+    trained=$variant
+    extra=()
+    if [ "$variant" = hnr_lookahead ]; then trained=$HNR_POLICY; extra=(--hnr "$HNR"); fi
+    policy="$RUNS/${trained}_s$seed/policy.pt"
+    if [ ! -f "$policy" ]; then
+      log "skipping $variant seed $seed: $policy not found (train it first)"
+      continue
+    fi
+    if [ -n "$LIMIT" ]; then extra+=(--limit "$LIMIT"); fi
+    pids=()
+    for ((i = 0; i < SHARDS; i++)); do
+      dir="$OUT/${variant}_s${seed}_$i"
+      folders+=("$dir")
+      if [ -f "$dir/results.json" ]; then continue; fi
+      log "vln-eval $variant seed $seed shard $i/$SHARDS -> $dir"
+      "$BIN/vln-eval" --episodes "$EPISODES" --houses-dir assets/episodes_v2/houses \
+        --waypoints assets/policy/waypoints.pt --max-decisions 10 --variants "$variant" \
+        --policy "$policy" --label "$variant s$seed" --instructions "$INSTRUCTIONS" \
+        --shard "$i/$SHARDS" --quiet --out "$dir" "${extra[@]}" > "$dir.log" 2>&1 &
+      pids+=($!)
+    done
+    for pid in "${pids[@]}"; do wait "$pid"; done
+  done
+done
+if [ ${#folders[@]} -eq 0 ]; then
+  log "no policy to evaluate"
+  exit 1
+fi
+log "merge -> $OUT/pooled"
+"$BIN/vln-eval" --merge "${folders[@]}" --pool-seeds --out "$OUT/pooled"
+log "done"
