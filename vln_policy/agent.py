@@ -115,7 +115,7 @@ class AgentConfig:
     branch_max: bool = True  # path-branch max over candidate + lookahead (False: candidates only)
     target: str = "soft"  # training target: "soft" (path-branch CE) or "hard" (nearest unvisited)
     stop_distance: float = 1.5  # the teacher stops within this geodesic distance of the goal (m)
-    lookahead_depth_resolution: int = 12  # side of HNR's RGB-D depth per predicted view
+    lookahead_depth_resolution: int = 8  # side of HNR's RGB-D depth per predicted view
     waypoint_depth_size: int = 64  # rendered depth is upsampled (bilinear) to this side
     rgb_points_per_side: int = 28  # observed views lifted to about this many RGB points a side
     gt_resolution: int = 112  # side of the real views rendered at candidates (gt_lookahead)

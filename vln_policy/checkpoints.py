@@ -54,6 +54,7 @@ LEGACY_AGENT_SETTINGS = {
     "lookahead_beyond_candidate": False,
     "teacher_stop_when_no_closer": False,
     "candidate_keeps_current_view": False,
+    "lookahead_depth_resolution": 12,
 }
 
 
