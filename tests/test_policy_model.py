@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -16,6 +17,7 @@ from vln_policy.model import (
     PolicyModel,
     collate_graphs,
     graph_sample_from_map,
+    instruction_chunks,
     load_policy,
     path_branch_scores,
     relative_position_features,
@@ -367,3 +369,106 @@ def test_graph_sample_from_map_uses_stored_features_and_keeps_autograd():
         graph_sample_from_map(tmap, [0.0, 0.0, 0.0], 0.0, torch.zeros(2, 4))
     with pytest.raises(ValueError, match="features"):
         graph_sample_from_map(TopologicalMap(), [0.0, 0.0, 0.0], 0.0)
+
+
+# ----------------------------------------------------------------------------- text similarity
+
+SIM_CFG = dataclasses.replace(CFG, text_similarity=True, max_chunks=3, max_node_views=4)
+
+
+def test_instruction_chunks_cut_at_punctuation_and_connectives():
+    text = "Exit the office. Turn left at the red sofa, and then stop by the lamp."
+    assert instruction_chunks(text, 8) == [
+        "Exit the office",
+        "Turn left at the red sofa",
+        "stop by the lamp",
+    ]
+    after = "Walk ahead after that go right into the bedroom next wait by the bed"
+    assert instruction_chunks(after, 8) == [
+        "Walk ahead",
+        "go right into the bedroom",
+        "wait by the bed",
+    ]
+    # beyond max_chunks the rest joins the last chunk; "sandy" is not cut at its "and"
+    assert instruction_chunks("a. b. c. d, sandy e", 2) == ["a", "b c d sandy e"]
+    assert instruction_chunks("go", 3) == ["go"]
+    assert instruction_chunks("...", 3) == ["..."]
+    with pytest.raises(ValueError, match="text"):
+        instruction_chunks("  ", 3)
+    with pytest.raises(ValueError, match="max_chunks"):
+        instruction_chunks("go", 0)
+
+
+def _sim_inputs(model: PolicyModel, n_views: list[int], seed: int):
+    """Packed node features of nodes with ``n_views`` views, and random unit chunks."""
+    g = torch.Generator().manual_seed(seed)
+    c = model.config
+    feats, raw = [], []
+    for k in n_views:
+        views = torch.randn(1, k, c.view_dim, generator=g) * 3
+        raw.append(views[0])
+        feats.append(
+            model.encode_views(views, torch.ones(1, k, dtype=torch.bool), torch.zeros(1, k))
+        )
+    chunks = torch.nn.functional.normalize(
+        torch.randn(1, c.max_chunks, c.view_dim, generator=g), dim=-1
+    )
+    return torch.cat(feats)[None], raw, chunks
+
+
+def test_chunk_similarities_match_a_loop_over_nodes_views_and_chunks():
+    model = _model(cfg=SIM_CFG)
+    assert model.feature_size == 32 + 4 * 24
+    feats, raw, chunks = _sim_inputs(model, [4, 1, 3], seed=5)
+    assert feats.shape == (1, 3, model.feature_size)
+    mask = torch.tensor([[True, True, True]])
+    chunk_mask = torch.tensor([[True, True, False]])
+    got = model.chunk_similarities(feats, mask, chunks, chunk_mask)
+    for i, views in enumerate(raw):
+        for j in range(3):
+            want = 0.0
+            if chunk_mask[0, j]:
+                want = max(float(torch.dot(v / v.norm(), chunks[0, j])) for v in views)
+            assert got[0, i, j].item() == pytest.approx(want, abs=1e-5)
+    # a padding node and a node without views give 0
+    none = torch.cat([feats[:, :1], torch.zeros_like(feats[:, :1])], dim=1)
+    out = model.chunk_similarities(none, torch.tensor([[True, True]]), chunks, chunk_mask)
+    assert torch.all(out[0, 1] == 0)
+    out = model.chunk_similarities(feats, torch.tensor([[True, False, True]]), chunks, chunk_mask)
+    assert torch.all(out[0, 1] == 0)
+
+
+def test_text_similarity_scores_follow_the_chunks_and_need_them():
+    model = _model(cfg=SIM_CFG)
+    feats, _, chunks = _sim_inputs(model, [4, 4, 2, 3], seed=7)
+    s = _sample([V, C, C, L], [-1, -1, -1, 1], seed=3)
+    batch = collate_graphs([s._replace(features=feats[0])])
+    words, wmask = _words(model, 1, [6], seed=1)
+    cmask = torch.ones(1, 3, dtype=torch.bool)
+    o1 = model(words, wmask, batch, chunks, cmask)
+    o2 = model(words, wmask, batch, chunks.flip(1), cmask)  # the same words, other chunks
+    assert not torch.allclose(o1.logits, o2.logits)
+    assert not torch.allclose(o1.logits[:, 0], o2.logits[:, 0])  # STOP reads them too
+    with pytest.raises(ValueError, match="chunks"):
+        model(words, wmask, batch)
+    with pytest.raises(ValueError, match="chunk_mask"):
+        model(words, wmask, batch, chunks, cmask[:, :2])
+    with pytest.raises(ValueError, match="graph.features"):  # unpacked features
+        model(words, wmask, collate_graphs([s]), chunks, cmask)
+    with pytest.raises(ValueError, match="max_node_views"):
+        model.encode_views(
+            torch.randn(1, 5, 24), torch.ones(1, 5, dtype=torch.bool), torch.zeros(1, 5)
+        )
+    # a policy without text similarity keeps hidden-size features
+    assert _model().feature_size == 32
+    assert _model().encode_views(
+        torch.randn(2, 3, 24), torch.ones(2, 3, dtype=torch.bool), torch.zeros(2, 3)
+    ).shape == (2, 32)
+
+
+def test_text_similarity_encodes_an_empty_view_set():
+    model = _model(cfg=SIM_CFG)
+    out = model.encode_views(
+        torch.zeros(0, 3, 24), torch.zeros(0, 3, dtype=torch.bool), torch.zeros(0, 3)
+    )
+    assert out.shape == (0, model.feature_size)

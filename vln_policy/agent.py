@@ -57,6 +57,7 @@ from vln_policy.model import (
     PolicyModel,
     collate_graphs,
     graph_sample_from_map,
+    instruction_chunks,
     stop_then_branch_log_probs,
 )
 from vln_policy.representations import (
@@ -372,6 +373,7 @@ class LookaheadAgent:
         self.config = config
         self.keep_cloud = keep_cloud
         self.match_losses: list[float] = []
+        self._chunks: tuple[torch.Tensor, torch.Tensor] | None = None  # this run's chunks
         if models.hnr is not None and config.hnr_samples is not None:
             import dataclasses
 
@@ -583,6 +585,7 @@ class LookaheadAgent:
                 logger.warning("instructions cut to %d tokens", max_tokens)
                 feats, tmask = feats[:, :max_tokens], tmask[:, :max_tokens]
             words_all = policy.encode_instruction(feats, tmask)
+            self._chunks = self._instruction_chunks(texts, device)
             for decision in range(cfg.max_decisions):
                 active = [e for e in episodes if not e.done]
                 if not active:
@@ -673,7 +676,7 @@ class LookaheadAgent:
                 pending.append((obs[j], float(headings[j]), nodes, list(cand_ids)))
         batch = collate_graphs([s._replace(features=s.features.to(device)) for s in samples])
         idx = torch.tensor([e.index for e in active], device=device)
-        out = policy(words_all[idx], tmask[idx], batch)
+        out = policy(words_all[idx], tmask[idx], batch, *self._chunks_of(idx))
         scores, act_scores = self._action_scores(out, batch, decision)
         result = _Decision(act_scores, act_scores.argmax(dim=1), [e.tmap for e in active], records)
         if trace:
@@ -683,6 +686,33 @@ class LookaheadAgent:
         if train:
             self._imitation(result, active, positions, batch, out, scores, words_all, tmask, idx)
         return result
+
+    def _instruction_chunks(
+        self, texts: list[str], device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(chunks [n, max_chunks, D], mask [n, max_chunks])``: the unit CLIP text
+        embeddings of each instruction's chunks (`instruction_chunks`), for a policy with
+        ``text_similarity``; None for one without."""
+        c = self.models.policy.config
+        if not c.text_similarity:
+            return None
+        pieces = [instruction_chunks(t, c.max_chunks) for t in texts]
+        flat = [p for ps in pieces for p in ps]
+        emb = self.models.clip.text_embeddings(flat, normalize=True).float().to(device)
+        chunks = torch.zeros(len(texts), c.max_chunks, emb.shape[-1], device=device)
+        mask = torch.zeros(len(texts), c.max_chunks, dtype=torch.bool, device=device)
+        k = 0
+        for i, ps in enumerate(pieces):
+            chunks[i, : len(ps)] = emb[k : k + len(ps)]
+            mask[i, : len(ps)] = True
+            k += len(ps)
+        return chunks, mask
+
+    def _chunks_of(self, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The chunk embeddings and mask of episodes ``idx`` (nothing without them)."""
+        if self._chunks is None:
+            return ()
+        return tuple(t[idx] for t in self._chunks)
 
     def _candidate_waypoints(
         self,
@@ -900,7 +930,7 @@ class LookaheadAgent:
         rows = torch.tensor(keep, device=idx.device)
         neg_idx = idx[torch.tensor([other[j] for j in keep], device=idx.device)]
         sub = type(batch)(*(t[rows] for t in batch))
-        neg = policy(words_all[neg_idx], tmask[neg_idx], sub)
+        neg = policy(words_all[neg_idx], tmask[neg_idx], sub, *self._chunks_of(neg_idx))
         pos_logit = policy.instruction_match(out.states[rows])
         neg_logit = policy.instruction_match(neg.states)
         logits = torch.cat([pos_logit, neg_logit])

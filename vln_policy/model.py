@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +61,7 @@ __all__ = [
     "collate_graphs",
     "graph_sample_from_map",
     "relative_position_features",
+    "instruction_chunks",
     "InstructionEncoder",
     "NodeEncoder",
     "GASA",
@@ -108,6 +110,11 @@ class PolicyConfig:
     match_head: bool = False  # an instruction-map matching head (the auxiliary loss of training)
     stop_distances: str = "zero"  # GASA distances of the STOP token: "zero" to every node
     # (DUET / ETPNav's padding) or "current": those of the agent's node (STOP = stay there)
+    text_similarity: bool = False  # node features carry their views' CLIP embeddings; each
+    # node gets the CLIP cosine of its views to every instruction chunk (max over views)
+    max_chunks: int = 8  # instruction chunks compared with the views (text_similarity)
+    max_node_views: int = 13  # views a node feature carries (text_similarity)
+    similarity_scale: float = 10.0  # cosines are multiplied by it before the projection
 
     def __post_init__(self) -> None:
         for name, low in (
@@ -120,6 +127,8 @@ class PolicyConfig:
             ("max_instruction_tokens", 1),
             ("instruction_layers", 0),
             ("panorama_layers", 0),
+            ("max_chunks", 1),
+            ("max_node_views", 1),
         ):
             value = checks.integer(name, getattr(self, name), minimum=low, wrong_type=ValueError)
             object.__setattr__(self, name, value)
@@ -133,7 +142,8 @@ class PolicyConfig:
             wrong_type=ValueError,
         )
         checks.one_of("stop_distances", self.stop_distances, ("zero", "current"))
-        for name in ("debug", "match_head"):
+        checks.number("similarity_scale", self.similarity_scale, above=0, wrong_type=ValueError)
+        for name in ("debug", "match_head", "text_similarity"):
             checks.flag(name, getattr(self, name), wrong_type=ValueError)
 
 
@@ -319,6 +329,32 @@ class PolicyOutput(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- encoders
+
+
+_CHUNK_BOUNDARY = re.compile(
+    r"[.,;:!?]+|\b(?:and then|after that|then|next|and)\b", flags=re.IGNORECASE
+)
+
+
+def instruction_chunks(text: str, max_chunks: int) -> list[str]:
+    """An instruction cut into its steps, for the node-chunk similarities.
+
+    Cuts at punctuation and at the connectives of route instructions ("and", "then", "after
+    that", "next"); empty pieces are dropped; beyond ``max_chunks`` the rest is joined into
+    the last chunk (the stop step stays in it). A text without a cut is one chunk.
+
+    Example: ``"Exit the office. Turn left at the red sofa, and stop by the lamp."`` ->
+    ``["Exit the office", "Turn left at the red sofa", "stop by the lamp"]``.
+    """
+    checks.text("text", text, strip=True, wrong_type=ValueError)
+    max_chunks = checks.integer("max_chunks", max_chunks, minimum=1, wrong_type=ValueError)
+    parts = [p.strip() for p in _CHUNK_BOUNDARY.split(text)]
+    parts = [p for p in parts if p]
+    if not parts:
+        return [text.strip()]
+    if len(parts) > max_chunks:
+        parts = parts[: max_chunks - 1] + [" ".join(parts[max_chunks - 1 :])]
+    return parts
 
 
 class InstructionEncoder(nn.Module):
@@ -630,6 +666,46 @@ class PolicyModel(nn.Module):
             if config.match_head
             else None
         )
+        # text_similarity: [cosine, cosine - the map's best cosine] per chunk -> hidden
+        self.similarity_proj = (
+            nn.Linear(2 * config.max_chunks, h) if config.text_similarity else None
+        )
+
+    @property
+    def feature_size(self) -> int:
+        """Width of the node features `encode_views` returns: ``hidden_size``, plus
+        ``max_node_views * view_dim`` (the unit CLIP embeddings of the node's views, zero rows
+        for missing views) with ``text_similarity``."""
+        c = self.config
+        return c.hidden_size + (c.max_node_views * c.view_dim if c.text_similarity else 0)
+
+    def chunk_similarities(
+        self,
+        features: torch.Tensor,
+        mask: torch.Tensor,
+        chunks: torch.Tensor,
+        chunk_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """Cosine of every node's views to every instruction chunk, max over the views.
+
+        Args:
+            features: ``[batch, n, feature_size]`` packed node features (`encode_views`).
+            mask: ``[batch, n]`` real nodes.
+            chunks: ``[batch, max_chunks, view_dim]`` unit CLIP text embeddings of the chunks.
+            chunk_mask: ``[batch, max_chunks]`` real chunks.
+
+        Returns:
+            ``[batch, n, max_chunks]``; 0 for padding chunks, padding nodes and nodes without a
+            view.
+        """
+        c = self.config
+        batch, n = mask.shape
+        keys = features[..., c.hidden_size :].reshape(batch, n, c.max_node_views, c.view_dim)
+        valid = (keys.abs().sum(dim=-1) > 0) & mask.bool()[..., None]  # [batch, n, views]
+        sims = torch.einsum("bnvd,bjd->bnjv", keys.float(), chunks.float())
+        sims = sims.masked_fill(~valid[:, :, None, :], -math.inf).amax(dim=-1)
+        keep = valid.any(dim=-1)[..., None] & chunk_mask.bool()[:, None, :]
+        return torch.where(keep, sims, torch.zeros_like(sims))
 
     def instruction_match(self, states: torch.Tensor) -> torch.Tensor:
         """Logit ``[batch]`` that the instruction describes the map the states were computed
@@ -652,11 +728,32 @@ class PolicyModel(nn.Module):
     def encode_views(
         self, views: torch.Tensor, view_mask: torch.Tensor, view_angles: torch.Tensor
     ) -> torch.Tensor:
-        """`NodeEncoder`: ``[n, n_views, view_dim]`` -> node features ``[n, hidden]``."""
-        return self.panorama_encoder(views, view_mask, view_angles)
+        """`NodeEncoder`: ``[n, n_views, view_dim]`` -> node features ``[n, feature_size]``
+        (with ``text_similarity`` the encoded ``[n, hidden]`` followed by the views' unit
+        embeddings, padded to ``max_node_views``)."""
+        encoded = self.panorama_encoder(views, view_mask, view_angles)
+        c = self.config
+        if not c.text_similarity:
+            return encoded
+        n, n_views = views.shape[:2]
+        if n_views > c.max_node_views:
+            raise ValueError(
+                f"views: expected at most max_node_views={c.max_node_views} views per node, "
+                f"got {n_views}"
+            )
+        keys = F.normalize(views.detach().float(), dim=-1) * view_mask.bool()[..., None]
+        keys = F.pad(keys, (0, 0, 0, c.max_node_views - n_views))
+        return torch.cat(
+            [encoded, keys.reshape(n, self.feature_size - c.hidden_size).to(encoded.dtype)], 1
+        )
 
     def forward(
-        self, words: torch.Tensor, word_mask: torch.Tensor, graph: GraphBatch
+        self,
+        words: torch.Tensor,
+        word_mask: torch.Tensor,
+        graph: GraphBatch,
+        chunks: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
     ) -> PolicyOutput:
         """Score the nodes of a batch of maps.
 
@@ -664,6 +761,9 @@ class PolicyModel(nn.Module):
             words: ``[batch, n_tokens, hidden]`` from `encode_instruction`.
             word_mask: ``[batch, n_tokens]`` bool, real tokens.
             graph: `GraphBatch` ``[batch, n_nodes, ...]`` (features from `encode_views`).
+            chunks: with ``text_similarity`` (needed): ``[batch, max_chunks, view_dim]`` unit
+                CLIP text embeddings of the instruction's chunks (`instruction_chunks`).
+            chunk_mask: ``[batch, max_chunks]`` bool, real chunks.
 
         Returns:
             `PolicyOutput` with the stop token at column 0 (connected to every node: map
@@ -676,7 +776,8 @@ class PolicyModel(nn.Module):
         h = c.hidden_size
         _check_shape("words", words, (batch, None, h), f"[{batch}, n_tokens, {h}]")
         _check_shape("word_mask", word_mask, tuple(words.shape[:2]), f"{list(words.shape[:2])}")
-        _check_shape("graph.features", graph.features, (batch, n, h), f"[{batch}, {n}, {h}]")
+        f = self.feature_size
+        _check_shape("graph.features", graph.features, (batch, n, f), f"[{batch}, {n}, {f}]")
         _check_shape("graph.distances", graph.distances, (batch, n, n), f"[{batch}, {n}, {n}]")
         _check_shape("graph.rel_pos", graph.rel_pos, (batch, n, 3), f"[{batch}, {n}, 3]")
         if c.debug:
@@ -689,23 +790,43 @@ class PolicyModel(nn.Module):
             [1.0 / c.distance_scale, 1.0, 1.0], device=device
         )
         nodes = (
-            self.feature_proj(graph.features.float())
+            self.feature_proj(graph.features[..., :h].float())
             + self.position_proj(rel)
             + self.type_embedding(graph.kinds.long().clamp(0, _N_TYPES - 1))
         )
+        near = graph.rel_pos[..., 0].float().masked_fill(~mask, math.inf)
+        cur = near.argmin(dim=1)  # the agent's node: the real node nearest the agent
+        stop_sim = None
+        if self.similarity_proj is not None:
+            if chunks is None or chunk_mask is None:
+                raise ValueError(
+                    "chunks: a text_similarity policy needs the instruction chunks' embeddings "
+                    "(chunks and chunk_mask)"
+                )
+            j = c.max_chunks
+            _check_shape("chunks", chunks, (batch, j, c.view_dim), f"[{batch}, {j}, {c.view_dim}]")
+            _check_shape("chunk_mask", chunk_mask, (batch, j), f"[{batch}, {j}]")
+            sims = self.chunk_similarities(graph.features, mask, chunks, chunk_mask)
+            best = sims.masked_fill(~mask[..., None], -math.inf).amax(dim=1, keepdim=True)
+            best = torch.nan_to_num(best, neginf=0.0)
+            rel_sims = torch.where(mask[..., None], sims - best, torch.zeros_like(sims))
+            sim_feat = self.similarity_proj(torch.cat([sims, rel_sims], -1) * c.similarity_scale)
+            nodes = nodes + sim_feat
+            stop_sim = sim_feat[torch.arange(batch, device=device), cur]  # STOP: stay here
         stop = (
             self.stop_feature
             + self.position_proj(torch.tensor([0.0, 0.0, 1.0], device=device))
             + self.type_embedding.weight[STOP_TYPE]
         )
-        x = torch.cat([stop.expand(batch, 1, h), nodes], dim=1)
+        stop = stop.expand(batch, 1, h)
+        if stop_sim is not None:
+            stop = stop + stop_sim[:, None]
+        x = torch.cat([stop, nodes], dim=1)
         x = self.node_drop(self.node_norm(x))
         full_mask = torch.cat([torch.ones(batch, 1, dtype=torch.bool, device=device), mask], 1)
         dist = F.pad(graph.distances.float(), (1, 0, 1, 0), value=0.0)  # stop: 0 to every node
         stop_row = torch.zeros_like(graph.distances[:, 0].float())
-        if c.stop_distances == "current":  # the agent's node: the real node nearest the agent
-            near = graph.rel_pos[..., 0].float().masked_fill(~mask, math.inf)
-            cur = near.argmin(dim=1)
+        if c.stop_distances == "current":  # the agent's node
             stop_row = graph.distances.float()[torch.arange(batch, device=device), cur]
             stop_row = torch.nan_to_num(stop_row, posinf=0.0)
         dist[:, 1:, 0] = torch.where(mask, stop_row, math.inf)

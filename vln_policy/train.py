@@ -129,6 +129,7 @@ class PolicyTrainConfig:
     controller: str = "actions"  # "actions" (low-level controller) or "graph" (placed at nodes)
     match_weight: float = 0.0  # instruction-map matching loss weight (0: off; > 0 adds the head)
     stop_distances: str = "current"  # STOP's GASA distances: the agent's node's, or "zero"
+    text_similarity: bool = True  # PolicyConfig.text_similarity: node-chunk CLIP cosines
 
     def __post_init__(self) -> None:
         checks.one_of("controller", self.controller, CONTROLLERS)
@@ -180,6 +181,7 @@ class PolicyTrainConfig:
             view_dim=int(clip.embed_dim),
             match_head=self.match_weight > 0,
             stop_distances=self.stop_distances,
+            text_similarity=self.text_similarity,
         )
 
     def teacher_probability(self, iteration: int) -> float:
