@@ -22,6 +22,7 @@ from vln_policy.model import (
     path_branch_scores,
     relative_position_features,
     save_policy,
+    view_chunk_similarities,
 )
 from vln_policy.teacher import (
     hard_target_loss,
@@ -373,7 +374,7 @@ def test_graph_sample_from_map_uses_stored_features_and_keeps_autograd():
 
 # ----------------------------------------------------------------------------- text similarity
 
-SIM_CFG = dataclasses.replace(CFG, text_similarity=True, max_chunks=3, max_node_views=4)
+SIM_CFG = dataclasses.replace(CFG, text_similarity=True, max_chunks=3)
 
 
 def test_instruction_chunks_cut_at_punctuation_and_connectives():
@@ -399,76 +400,83 @@ def test_instruction_chunks_cut_at_punctuation_and_connectives():
         instruction_chunks("go", 0)
 
 
-def _sim_inputs(model: PolicyModel, n_views: list[int], seed: int):
-    """Packed node features of nodes with ``n_views`` views, and random unit chunks."""
+def _unit(*shape: int, seed: int) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
-    c = model.config
-    feats, raw = [], []
-    for k in n_views:
-        views = torch.randn(1, k, c.view_dim, generator=g) * 3
-        raw.append(views[0])
-        feats.append(
-            model.encode_views(views, torch.ones(1, k, dtype=torch.bool), torch.zeros(1, k))
-        )
-    chunks = torch.nn.functional.normalize(
-        torch.randn(1, c.max_chunks, c.view_dim, generator=g), dim=-1
-    )
-    return torch.cat(feats)[None], raw, chunks
+    return torch.nn.functional.normalize(torch.randn(*shape, generator=g), dim=-1)
 
 
-def test_chunk_similarities_match_a_loop_over_nodes_views_and_chunks():
-    model = _model(cfg=SIM_CFG)
-    assert model.feature_size == 32 + 4 * 24
-    feats, raw, chunks = _sim_inputs(model, [4, 1, 3], seed=5)
-    assert feats.shape == (1, 3, model.feature_size)
-    mask = torch.tensor([[True, True, True]])
-    chunk_mask = torch.tensor([[True, True, False]])
-    got = model.chunk_similarities(feats, mask, chunks, chunk_mask)
-    for i, views in enumerate(raw):
-        for j in range(3):
-            want = 0.0
-            if chunk_mask[0, j]:
-                want = max(float(torch.dot(v / v.norm(), chunks[0, j])) for v in views)
-            assert got[0, i, j].item() == pytest.approx(want, abs=1e-5)
-    # a padding node and a node without views give 0
-    none = torch.cat([feats[:, :1], torch.zeros_like(feats[:, :1])], dim=1)
-    out = model.chunk_similarities(none, torch.tensor([[True, True]]), chunks, chunk_mask)
-    assert torch.all(out[0, 1] == 0)
-    out = model.chunk_similarities(feats, torch.tensor([[True, False, True]]), chunks, chunk_mask)
-    assert torch.all(out[0, 1] == 0)
-
-
-def test_text_similarity_scores_follow_the_chunks_and_need_them():
-    model = _model(cfg=SIM_CFG)
-    feats, _, chunks = _sim_inputs(model, [4, 4, 2, 3], seed=7)
-    s = _sample([V, C, C, L], [-1, -1, -1, 1], seed=3)
-    batch = collate_graphs([s._replace(features=feats[0])])
-    words, wmask = _words(model, 1, [6], seed=1)
-    cmask = torch.ones(1, 3, dtype=torch.bool)
-    o1 = model(words, wmask, batch, chunks, cmask)
-    o2 = model(words, wmask, batch, chunks.flip(1), cmask)  # the same words, other chunks
-    assert not torch.allclose(o1.logits, o2.logits)
-    assert not torch.allclose(o1.logits[:, 0], o2.logits[:, 0])  # STOP reads them too
+def test_view_chunk_similarities_match_a_loop_over_views_and_chunks():
+    g = torch.Generator().manual_seed(5)
+    views = torch.randn(3, 4, 24, generator=g) * 3
+    vmask = torch.tensor([[1, 1, 1, 1], [1, 0, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
+    chunks = _unit(2, 3, 24, seed=6) * 2  # normalised inside
+    cmask = torch.tensor([[True, True, False], [True, False, False]])
+    got = view_chunk_similarities(views, vmask, chunks, cmask)
+    assert got.shape == (3, 2, 3)
+    for n in range(3):
+        for i in range(2):
+            for j in range(3):
+                want = 0.0
+                if cmask[i, j] and vmask[n].any():
+                    want = max(
+                        float(torch.dot(views[n, v] / views[n, v].norm(), chunks[i, j] / 2))
+                        for v in range(4)
+                        if vmask[n, v]
+                    )
+                assert got[n, i, j].item() == pytest.approx(want, abs=1e-5)
     with pytest.raises(ValueError, match="chunks"):
+        view_chunk_similarities(views, vmask, chunks[..., :5], cmask)
+
+
+def _sim_batch(model: PolicyModel, n_instructions: int, seed: int):
+    """A 4-node map whose features were encoded with ``n_instructions`` random chunk sets."""
+    g = torch.Generator().manual_seed(seed)
+    chunks = _unit(n_instructions, 3, 24, seed=seed + 1)
+    cmask = torch.ones(n_instructions, 3, dtype=torch.bool)
+    views = torch.randn(4, 5, 24, generator=g)
+    feats = model.encode_views(
+        views, torch.ones(4, 5, dtype=torch.bool), torch.zeros(4, 5), chunks, cmask
+    )
+    s = _sample([V, C, C, L], [-1, -1, -1, 1], seed=3)
+    return collate_graphs([s._replace(features=feats)]), s, views, chunks, cmask
+
+
+def test_text_similarity_features_carry_every_instructions_similarities():
+    model = _model(cfg=SIM_CFG)
+    assert model.feature_size(2) == 32 + 2 * 3 and _model().feature_size(2) == 32
+    batch, _, views, chunks, cmask = _sim_batch(model, 2, seed=7)
+    assert batch.features.shape == (1, 4, 32 + 6)
+    want = view_chunk_similarities(views, torch.ones(4, 5, dtype=torch.bool), chunks, cmask)
+    assert torch.allclose(batch.features[0, :, 32:], want.reshape(4, 6))
+    out = model.encode_views(
+        torch.zeros(0, 3, 24), torch.zeros(0, 3, dtype=torch.bool), torch.zeros(0, 3), chunks, cmask
+    )
+    assert out.shape == (0, 38)
+
+
+def test_text_similarity_scores_follow_the_instruction_index_and_need_it():
+    model = _model(cfg=SIM_CFG)
+    batch, s, _, chunks, cmask = _sim_batch(model, 2, seed=7)
+    words, wmask = _words(model, 1, [6], seed=1)
+    o0 = model(words, wmask, batch, torch.tensor([0]))
+    o1 = model(words, wmask, batch, torch.tensor([1]))  # the same words, the other chunks
+    assert not torch.allclose(o0.logits, o1.logits)
+    assert not torch.allclose(o0.logits[:, 0], o1.logits[:, 0])  # STOP reads them too
+    with pytest.raises(ValueError, match="instruction_index"):
         model(words, wmask, batch)
-    with pytest.raises(ValueError, match="chunk_mask"):
-        model(words, wmask, batch, chunks, cmask[:, :2])
-    with pytest.raises(ValueError, match="graph.features"):  # unpacked features
-        model(words, wmask, collate_graphs([s]), chunks, cmask)
-    with pytest.raises(ValueError, match="max_node_views"):
+    with pytest.raises(ValueError, match="instruction_index"):
+        model(words, wmask, batch, torch.tensor([2]))
+    with pytest.raises(ValueError, match="graph.features"):  # features without similarities
+        model(words, wmask, collate_graphs([s]), torch.tensor([0]))
+    with pytest.raises(ValueError, match="chunks"):
         model.encode_views(
             torch.randn(1, 5, 24), torch.ones(1, 5, dtype=torch.bool), torch.zeros(1, 5)
         )
-    # a policy without text similarity keeps hidden-size features
-    assert _model().feature_size == 32
-    assert _model().encode_views(
-        torch.randn(2, 3, 24), torch.ones(2, 3, dtype=torch.bool), torch.zeros(2, 3)
-    ).shape == (2, 32)
-
-
-def test_text_similarity_encodes_an_empty_view_set():
-    model = _model(cfg=SIM_CFG)
-    out = model.encode_views(
-        torch.zeros(0, 3, 24), torch.zeros(0, 3, dtype=torch.bool), torch.zeros(0, 3)
-    )
-    assert out.shape == (0, model.feature_size)
+    with pytest.raises(ValueError, match="chunks"):
+        _model().encode_views(
+            torch.randn(1, 5, 24),
+            torch.ones(1, 5, dtype=torch.bool),
+            torch.zeros(1, 5),
+            chunks,
+            cmask,
+        )

@@ -35,6 +35,7 @@ Example::
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -654,7 +655,7 @@ class LookaheadAgent:
         n = len(active)
         angles = (torch.arange(N_VIEWS, device=device).float() * VIEW_STEP)[None].expand(n, -1)
         vmask = torch.ones(n, N_VIEWS, dtype=torch.bool, device=device)
-        visited_feat = policy.encode_views(emb, vmask, angles)
+        visited_feat = self._encoder()(emb, vmask, angles)
         samples, records, pending = [], [], []
         for j, ep in enumerate(active):
             self._lift(ep, obs[j], None if grid is None else grid[j], headings[j], decision)
@@ -676,7 +677,7 @@ class LookaheadAgent:
                 pending.append((obs[j], float(headings[j]), nodes, list(cand_ids)))
         batch = collate_graphs([s._replace(features=s.features.to(device)) for s in samples])
         idx = torch.tensor([e.index for e in active], device=device)
-        out = policy(words_all[idx], tmask[idx], batch, *self._chunks_of(idx))
+        out = policy(words_all[idx], tmask[idx], batch, *self._instruction_index(idx))
         scores, act_scores = self._action_scores(out, batch, decision)
         result = _Decision(act_scores, act_scores.argmax(dim=1), [e.tmap for e in active], records)
         if trace:
@@ -708,11 +709,18 @@ class LookaheadAgent:
             k += len(ps)
         return chunks, mask
 
-    def _chunks_of(self, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The chunk embeddings and mask of episodes ``idx`` (nothing without them)."""
+    def _instruction_index(self, idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The policy's ``instruction_index`` argument for the rollout's episodes ``idx``
+        (nothing without text similarity)."""
+        return () if self._chunks is None else (idx,)
+
+    def _encoder(self) -> Any:
+        """The policy's view-set encoder, given this rollout's instruction chunks when it
+        compares the views with them."""
+        encode = self.models.policy.encode_views
         if self._chunks is None:
-            return ()
-        return tuple(t[idx] for t in self._chunks)
+            return encode
+        return functools.partial(encode, chunks=self._chunks[0], chunk_mask=self._chunks[1])
 
     def _candidate_waypoints(
         self,
@@ -784,7 +792,7 @@ class LookaheadAgent:
             logger.debug("dropped %d off-floor candidates", int((~ok).sum()))
         a, r = a[ok], r[ok]
         query = CandidateQuery(torch.as_tensor(position, dtype=torch.float32), heading, views, a, r)
-        nodes: CandidateNodes = self._representation(ep)(query, self.models.policy.encode_views)
+        nodes: CandidateNodes = self._representation(ep)(query, self._encoder())
         tmap = ep.tmap
         tmap.clear_lookahead()
         tmap.arrive(position, feature=visited_feature, target=None)
@@ -930,7 +938,7 @@ class LookaheadAgent:
         rows = torch.tensor(keep, device=idx.device)
         neg_idx = idx[torch.tensor([other[j] for j in keep], device=idx.device)]
         sub = type(batch)(*(t[rows] for t in batch))
-        neg = policy(words_all[neg_idx], tmask[neg_idx], sub, *self._chunks_of(neg_idx))
+        neg = policy(words_all[neg_idx], tmask[neg_idx], sub, *self._instruction_index(neg_idx))
         pos_logit = policy.instruction_match(out.states[rows])
         neg_logit = policy.instruction_match(neg.states)
         logits = torch.cat([pos_logit, neg_logit])

@@ -62,6 +62,7 @@ __all__ = [
     "graph_sample_from_map",
     "relative_position_features",
     "instruction_chunks",
+    "view_chunk_similarities",
     "InstructionEncoder",
     "NodeEncoder",
     "GASA",
@@ -110,10 +111,9 @@ class PolicyConfig:
     match_head: bool = False  # an instruction-map matching head (the auxiliary loss of training)
     stop_distances: str = "zero"  # GASA distances of the STOP token: "zero" to every node
     # (DUET / ETPNav's padding) or "current": those of the agent's node (STOP = stay there)
-    text_similarity: bool = False  # node features carry their views' CLIP embeddings; each
-    # node gets the CLIP cosine of its views to every instruction chunk (max over views)
+    text_similarity: bool = False  # each node gets the CLIP cosine of its views to every
+    # chunk of the instruction (max over the views), carried in its feature
     max_chunks: int = 8  # instruction chunks compared with the views (text_similarity)
-    max_node_views: int = 13  # views a node feature carries (text_similarity)
     similarity_scale: float = 10.0  # cosines are multiplied by it before the projection
 
     def __post_init__(self) -> None:
@@ -128,7 +128,6 @@ class PolicyConfig:
             ("instruction_layers", 0),
             ("panorama_layers", 0),
             ("max_chunks", 1),
-            ("max_node_views", 1),
         ):
             value = checks.integer(name, getattr(self, name), minimum=low, wrong_type=ValueError)
             object.__setattr__(self, name, value)
@@ -355,6 +354,35 @@ def instruction_chunks(text: str, max_chunks: int) -> list[str]:
     if len(parts) > max_chunks:
         parts = parts[: max_chunks - 1] + [" ".join(parts[max_chunks - 1 :])]
     return parts
+
+
+def view_chunk_similarities(
+    views: torch.Tensor, view_mask: torch.Tensor, chunks: torch.Tensor, chunk_mask: torch.Tensor
+) -> torch.Tensor:
+    """CLIP cosine of view sets to instruction chunks, max over each set's views.
+
+    Args:
+        views: ``[n, n_views, D]`` CLIP view embeddings (normalised here).
+        view_mask: ``[n, n_views]`` bool, real views.
+        chunks: ``[n_instructions, n_chunks, D]`` chunk text embeddings (normalised here).
+        chunk_mask: ``[n_instructions, n_chunks]`` bool, real chunks.
+
+    Returns:
+        ``[n, n_instructions, n_chunks]`` float32: ``max_v cos(view_v, chunk)``; 0 for padding
+        chunks and for sets without a real view.
+    """
+    _check_shape("views", views, (None, None, None), "[n, n_views, D]")
+    _check_shape("view_mask", view_mask, tuple(views.shape[:2]), f"{list(views.shape[:2])}")
+    d = int(views.shape[-1])
+    _check_shape("chunks", chunks, (None, None, d), f"[n_instructions, n_chunks, {d}]")
+    _check_shape("chunk_mask", chunk_mask, tuple(chunks.shape[:2]), f"{list(chunks.shape[:2])}")
+    v = F.normalize(views.float(), dim=-1)
+    t = F.normalize(chunks.float(), dim=-1).to(v.device)
+    sims = torch.einsum("nvd,ijd->nijv", v, t)
+    valid = view_mask.bool()
+    sims = sims.masked_fill(~valid[:, None, None, :], -math.inf).amax(dim=-1)
+    keep = valid.any(dim=1)[:, None, None] & chunk_mask.bool().to(v.device)[None]
+    return torch.where(keep, sims, torch.zeros_like(sims))
 
 
 class InstructionEncoder(nn.Module):
@@ -671,41 +699,11 @@ class PolicyModel(nn.Module):
             nn.Linear(2 * config.max_chunks, h) if config.text_similarity else None
         )
 
-    @property
-    def feature_size(self) -> int:
+    def feature_size(self, n_instructions: int = 0) -> int:
         """Width of the node features `encode_views` returns: ``hidden_size``, plus
-        ``max_node_views * view_dim`` (the unit CLIP embeddings of the node's views, zero rows
-        for missing views) with ``text_similarity``."""
+        ``n_instructions * max_chunks`` chunk similarities with ``text_similarity``."""
         c = self.config
-        return c.hidden_size + (c.max_node_views * c.view_dim if c.text_similarity else 0)
-
-    def chunk_similarities(
-        self,
-        features: torch.Tensor,
-        mask: torch.Tensor,
-        chunks: torch.Tensor,
-        chunk_mask: torch.Tensor,
-    ) -> torch.Tensor:
-        """Cosine of every node's views to every instruction chunk, max over the views.
-
-        Args:
-            features: ``[batch, n, feature_size]`` packed node features (`encode_views`).
-            mask: ``[batch, n]`` real nodes.
-            chunks: ``[batch, max_chunks, view_dim]`` unit CLIP text embeddings of the chunks.
-            chunk_mask: ``[batch, max_chunks]`` real chunks.
-
-        Returns:
-            ``[batch, n, max_chunks]``; 0 for padding chunks, padding nodes and nodes without a
-            view.
-        """
-        c = self.config
-        batch, n = mask.shape
-        keys = features[..., c.hidden_size :].reshape(batch, n, c.max_node_views, c.view_dim)
-        valid = (keys.abs().sum(dim=-1) > 0) & mask.bool()[..., None]  # [batch, n, views]
-        sims = torch.einsum("bnvd,bjd->bnjv", keys.float(), chunks.float())
-        sims = sims.masked_fill(~valid[:, :, None, :], -math.inf).amax(dim=-1)
-        keep = valid.any(dim=-1)[..., None] & chunk_mask.bool()[:, None, :]
-        return torch.where(keep, sims, torch.zeros_like(sims))
+        return c.hidden_size + (n_instructions * c.max_chunks if c.text_similarity else 0)
 
     def instruction_match(self, states: torch.Tensor) -> torch.Tensor:
         """Logit ``[batch]`` that the instruction describes the map the states were computed
@@ -726,34 +724,42 @@ class PolicyModel(nn.Module):
         return self.instruction_encoder(features, mask)
 
     def encode_views(
-        self, views: torch.Tensor, view_mask: torch.Tensor, view_angles: torch.Tensor
+        self,
+        views: torch.Tensor,
+        view_mask: torch.Tensor,
+        view_angles: torch.Tensor,
+        chunks: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """`NodeEncoder`: ``[n, n_views, view_dim]`` -> node features ``[n, feature_size]``
-        (with ``text_similarity`` the encoded ``[n, hidden]`` followed by the views' unit
-        embeddings, padded to ``max_node_views``)."""
+        """`NodeEncoder`: ``[n, n_views, view_dim]`` -> node features.
+
+        Without ``text_similarity``: ``[n, hidden]``. With it, ``chunks`` ``[n_instructions,
+        max_chunks, view_dim]`` (unit CLIP text embeddings of the chunks of every instruction
+        the nodes may be scored with, e.g. the batch's) and ``chunk_mask`` ``[n_instructions,
+        max_chunks]`` are needed, and the feature is the encoded ``[n, hidden]`` followed by
+        `view_chunk_similarities` flattened, ``[n, hidden + n_instructions * max_chunks]``.
+        """
         encoded = self.panorama_encoder(views, view_mask, view_angles)
         c = self.config
         if not c.text_similarity:
+            if chunks is not None:
+                raise ValueError("chunks: this policy was built with text_similarity=False")
             return encoded
-        n, n_views = views.shape[:2]
-        if n_views > c.max_node_views:
+        if chunks is None or chunk_mask is None:
             raise ValueError(
-                f"views: expected at most max_node_views={c.max_node_views} views per node, "
-                f"got {n_views}"
+                "chunks: a text_similarity policy encodes nodes with the instruction chunks' "
+                "embeddings (chunks and chunk_mask)"
             )
-        keys = F.normalize(views.detach().float(), dim=-1) * view_mask.bool()[..., None]
-        keys = F.pad(keys, (0, 0, 0, c.max_node_views - n_views))
-        return torch.cat(
-            [encoded, keys.reshape(n, self.feature_size - c.hidden_size).to(encoded.dtype)], 1
-        )
+        sims = view_chunk_similarities(views.detach(), view_mask, chunks, chunk_mask)
+        flat = sims.reshape(sims.shape[0], sims.shape[1] * sims.shape[2])
+        return torch.cat([encoded, flat.to(encoded.dtype)], dim=1)
 
     def forward(
         self,
         words: torch.Tensor,
         word_mask: torch.Tensor,
         graph: GraphBatch,
-        chunks: torch.Tensor | None = None,
-        chunk_mask: torch.Tensor | None = None,
+        instruction_index: torch.Tensor | None = None,
     ) -> PolicyOutput:
         """Score the nodes of a batch of maps.
 
@@ -761,9 +767,9 @@ class PolicyModel(nn.Module):
             words: ``[batch, n_tokens, hidden]`` from `encode_instruction`.
             word_mask: ``[batch, n_tokens]`` bool, real tokens.
             graph: `GraphBatch` ``[batch, n_nodes, ...]`` (features from `encode_views`).
-            chunks: with ``text_similarity`` (needed): ``[batch, max_chunks, view_dim]`` unit
-                CLIP text embeddings of the instruction's chunks (`instruction_chunks`).
-            chunk_mask: ``[batch, max_chunks]`` bool, real chunks.
+            instruction_index: with ``text_similarity`` (needed): ``[batch]`` int64, which of
+                the instructions the node features were encoded with (`encode_views`'s
+                ``chunks``) each row's words are.
 
         Returns:
             `PolicyOutput` with the stop token at column 0 (connected to every node: map
@@ -776,8 +782,12 @@ class PolicyModel(nn.Module):
         h = c.hidden_size
         _check_shape("words", words, (batch, None, h), f"[{batch}, n_tokens, {h}]")
         _check_shape("word_mask", word_mask, tuple(words.shape[:2]), f"{list(words.shape[:2])}")
-        f = self.feature_size
-        _check_shape("graph.features", graph.features, (batch, n, f), f"[{batch}, {n}, {f}]")
+        j = c.max_chunks
+        width = int(graph.features.shape[-1]) if graph.features.ndim == 3 else -1
+        n_instr = max(1, (width - h) // j) if c.text_similarity else 0
+        f = self.feature_size(n_instr)
+        what = f"[{batch}, {n}, {h}" + (f" + n_instructions * {j}]" if c.text_similarity else "]")
+        _check_shape("graph.features", graph.features, (batch, n, f), what)
         _check_shape("graph.distances", graph.distances, (batch, n, n), f"[{batch}, {n}, {n}]")
         _check_shape("graph.rel_pos", graph.rel_pos, (batch, n, 3), f"[{batch}, {n}, 3]")
         if c.debug:
@@ -798,15 +808,23 @@ class PolicyModel(nn.Module):
         cur = near.argmin(dim=1)  # the agent's node: the real node nearest the agent
         stop_sim = None
         if self.similarity_proj is not None:
-            if chunks is None or chunk_mask is None:
+            if instruction_index is None:
                 raise ValueError(
-                    "chunks: a text_similarity policy needs the instruction chunks' embeddings "
-                    "(chunks and chunk_mask)"
+                    "instruction_index: a text_similarity policy needs the instruction each row "
+                    "scores with ([batch] int64)"
                 )
-            j = c.max_chunks
-            _check_shape("chunks", chunks, (batch, j, c.view_dim), f"[{batch}, {j}, {c.view_dim}]")
-            _check_shape("chunk_mask", chunk_mask, (batch, j), f"[{batch}, {j}]")
-            sims = self.chunk_similarities(graph.features, mask, chunks, chunk_mask)
+            _check_shape("instruction_index", instruction_index, (batch,), f"[{batch}]")
+            if (
+                batch
+                and not 0 <= int(instruction_index.min()) <= int(instruction_index.max()) < n_instr
+            ):
+                raise ValueError(
+                    f"instruction_index: expected indices below the {n_instr} instructions the "
+                    f"node features carry, got {instruction_index.tolist()}"
+                )
+            table = graph.features[..., h:].float().reshape(batch, n, n_instr, j)
+            rows = instruction_index.long().to(device)[:, None, None, None].expand(batch, n, 1, j)
+            sims = table.gather(2, rows).squeeze(2)  # [batch, n, max_chunks]
             best = sims.masked_fill(~mask[..., None], -math.inf).amax(dim=1, keepdim=True)
             best = torch.nan_to_num(best, neginf=0.0)
             rel_sims = torch.where(mask[..., None], sims - best, torch.zeros_like(sims))
