@@ -491,7 +491,7 @@ def write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: in
         f"Means with 95 % bootstrap intervals ({unit}); OSR, SR, SPL, nDTW, SDTW in %; TL, NE "
         "in m; failed and skipped episodes are excluded from the means.\n\n" + table
     )
-    if "difference_rows" in report:
+    if any("pooled_from" in r for r in rows):
         md += (
             '\nRows "X (seeds a, b, ...)" pool the training seeds "X sa", "X sb", ...: every '
             "metric is the seeds' mean per episode, on the episodes every seed completed, and "
