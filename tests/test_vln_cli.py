@@ -241,6 +241,32 @@ def test_policy_with_retired_or_unknown_agent_setting(vln_cli_files, tmp_path):
         load_setup("single_view", bad, None, None, None, waypoint_source="occupancy")
 
 
+def test_recorded_clip_path_resolves_inside_the_assets_folder(vln_cli_files, tmp_path, monkeypatch):
+    """A policy that recorded its CLIP as ``assets/clip/<file>`` (relative to the checkout it
+    was trained in) loads that CLIP from another working folder, from the assets folder; other
+    specs are kept as they are."""
+    from vln_policy import checkpoints
+
+    r = vln_cli_files["root"]
+    assets = tmp_path / "assets_copy"
+    (assets / "clip").mkdir(parents=True)
+    (assets / "clip" / "mine.pt").write_bytes((r / "clip.pt").read_bytes())
+    monkeypatch.setattr(checkpoints, "ASSETS", assets)
+    monkeypatch.chdir(tmp_path)
+    assert checkpoints.recorded_asset("assets/clip/mine.pt") == str(assets / "clip" / "mine.pt")
+    assert checkpoints.recorded_asset("assets/clip/absent.pt") == "assets/clip/absent.pt"
+    assert checkpoints.recorded_asset("synthetic") == "synthetic"
+    assert checkpoints.recorded_asset(None) is None
+    clip = ClipEncoder(random_clip(tiny_clip_config(), seed=0))
+    agent = dataclasses.asdict(AgentConfig(variant="single_view", waypoint_source="occupancy"))
+    policy = tmp_path / "p.pt"
+    save_policy(policy, tiny_policy(clip), {"agent": agent, "clip": "assets/clip/mine.pt"})
+    loaded = checkpoints.load_setup(
+        "single_view", policy, None, None, None, waypoint_source="occupancy"
+    )
+    assert loaded.clip_spec == str(assets / "clip" / "mine.pt")
+
+
 def test_command_modules_re_export_what_moved_to_the_library():
     """The evaluation, loading and drawing that moved out of the command-line modules stay
     importable under their old names there (the same objects as the library's)."""

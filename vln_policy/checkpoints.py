@@ -34,6 +34,7 @@ __all__ = [
     "load_hnr",
     "load_policy_checkpoint",
     "load_setup",
+    "recorded_asset",
 ]
 
 ASSETS = assets_dir()  # $HNR_TAICHI_ASSETS, the checkout or the installed copy
@@ -56,6 +57,19 @@ LEGACY_AGENT_SETTINGS = {
     "candidate_keeps_current_view": False,
     "lookahead_depth_resolution": 12,
 }
+
+
+def recorded_asset(spec: str | None) -> str | None:
+    """A file spec a checkpoint recorded at training time, usable from anywhere: a relative
+    ``assets/...`` path that does not exist from the working folder is taken inside `ASSETS`
+    (the checkout's or the installed copy); every other spec is returned as it is."""
+    if spec is None:
+        return None
+    path = Path(spec)
+    if path.is_absolute() or path.exists() or not path.parts or path.parts[0] != "assets":
+        return spec
+    inside = ASSETS.joinpath(*path.parts[1:])
+    return str(inside) if inside.exists() else spec
 
 
 def default_policy_path(variant: str) -> Path:
@@ -170,7 +184,7 @@ def load_setup(
             f"policy (seed {seed}); create it with: vln-train policy --variant {variant} "
             f"--out runs/policy_{variant} and copy runs/policy_{variant}/policy.pt there"
         )
-    clip_spec = clip or meta.get("clip")
+    clip_spec = clip or recorded_asset(meta.get("clip"))
     if clip_spec is None:
         clip_spec = "synthetic" if DEFAULT_CLIP.is_file() else "random"
         if clip_spec == "random":
