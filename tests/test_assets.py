@@ -62,7 +62,7 @@ def test_checkout_folder_by_default_and_every_caller_uses_it(no_assets_env):
 
     assert assets_dir() == REPO / "assets" and world_assets_dir is assets_dir
     assert synthetic_clip_path() == REPO / "assets" / "clip" / "synthetic_clip.pt"
-    assert common.DEFAULT_EPISODES == REPO / "assets" / "episodes" / "val_unseen.json.gz"
+    assert common.DEFAULT_EPISODES == REPO / "assets" / "episodes_v2" / "val_unseen.json.gz"
     for name in SHIPPED:
         assert (assets_dir() / name).is_file(), name
 

@@ -1,5 +1,6 @@
 """The shipped HNR checkpoints: they load, belong to the shipped CLIP, and are what their
-notes say (the ablation models differ from the main one in exactly their flag)."""
+notes say (the ablation models differ from the main one in exactly their flag); the default
+policies load with their CLIP and HNR and no note about retired or renamed settings."""
 
 from __future__ import annotations
 
@@ -45,3 +46,20 @@ def test_shipped_hnr_v3_belongs_to_clip_v2_and_differs_only_as_its_note_says(mai
     assert ckpt.state["step"] == 11000 and int(ckpt.state["stats"]["n_views"]) >= 60000
     diff = {k: v for k, v in ckpt.config.items() if main_config.get(k) != v}
     assert diff == {"densest_per_ray": 16}
+
+
+@pytest.mark.parametrize("variant", ["single_view", "gt_lookahead", "hnr_lookahead"])
+def test_default_policies_load_with_their_clip_and_hnr_without_notes_on_settings(variant):
+    """vln-navigate's and vln-eval's defaults: the policies at scale, CLIP version 2 (the one
+    HNR version 3 predicts), the waypoint predictor; nothing retired, unknown or substituted."""
+    from vln_policy.checkpoints import DEFAULT_CLIP, DEFAULT_HNR, load_setup
+    from vln_policy.cli.common import DEFAULT_WAYPOINTS
+
+    setup = load_setup(variant, None, DEFAULT_WAYPOINTS, None, None)
+    assert Path(setup.clip_spec).resolve() == DEFAULT_CLIP.resolve()
+    assert setup.policy_path is not None and setup.policy_path.parent.name == "v2"
+    assert setup.config.variant == variant and setup.config.waypoint_source == "predictor"
+    assert not [n for n in setup.notes if "MISSING" in n or "ignoring" in n or "note:" in n]
+    assert (setup.models.hnr is not None) == (variant == "hnr_lookahead")
+    if variant == "hnr_lookahead":
+        assert any(str(DEFAULT_HNR) in n for n in setup.notes)

@@ -267,6 +267,39 @@ def test_recorded_clip_path_resolves_inside_the_assets_folder(vln_cli_files, tmp
     assert loaded.clip_spec == str(assets / "clip" / "mine.pt")
 
 
+def test_hnr_of_another_clip_is_refused_and_the_policy_s_own_hnr_is_the_default(
+    vln_cli_files, tmp_path
+):
+    """HNR predicts one CLIP's features: an HNR checkpoint recording another CLIP file than the
+    policy's is an error naming both; without --hnr the policy's recorded HNR is used."""
+    from hnr_taichi.clip import save_clip
+    from hnr_taichi.model import HNR, HNRConfig
+    from hnr_taichi.pretrain import clip_file_sha256
+    from vln_policy.checkpoints import check_hnr_clip, load_setup
+
+    r = vln_cli_files["root"]
+    mine, other = r / "clip.pt", tmp_path / "other_clip.pt"
+    clip_b = random_clip(tiny_clip_config(), seed=1)
+    save_clip(other, clip_b.model, clip_b.config)
+    cfg = HNRConfig.small()
+    hnr = tmp_path / "hnr.pt"
+    HNR(cfg).save(hnr, extra={"clip": str(other), "clip_sha256": clip_file_sha256(str(other))})
+    check_hnr_clip(hnr, str(other))
+    check_hnr_clip(hnr, "random")  # random weights: no file to compare
+    with pytest.raises(ValueError, match=r"--hnr: .*hnr\.pt.*other_clip\.pt.*clip\.pt"):
+        check_hnr_clip(hnr, str(mine))
+    clip = ClipEncoder(random_clip(tiny_clip_config(), seed=0))
+    agent = dataclasses.asdict(AgentConfig(variant="hnr_lookahead", waypoint_source="occupancy"))
+    policy = tmp_path / "p.pt"
+    save_policy(policy, tiny_policy(clip), {"agent": agent, "clip": str(mine), "hnr": str(hnr)})
+    with pytest.raises(ValueError, match="predicts the features of the CLIP"):
+        load_setup("hnr_lookahead", policy, None, None, None, waypoint_source="occupancy")
+    loaded = load_setup(
+        "hnr_lookahead", policy, None, None, str(other), waypoint_source="occupancy"
+    )
+    assert any(n.startswith(f"hnr: {hnr}") for n in loaded.notes)
+
+
 def test_command_modules_re_export_what_moved_to_the_library():
     """The evaluation, loading and drawing that moved out of the command-line modules stay
     importable under their old names there (the same objects as the library's)."""

@@ -3,8 +3,10 @@ navigation, the networks of a run (`NavigationModels`) from their specs and path
 everything a navigation run needs with reported fallbacks (`load_setup`: a missing checkpoint
 is named together with the command that creates it and replaced by a stand-in).
 
-The default checkpoints are in the assets folder (`ASSETS`): ``policy/policy_<variant>.pt``
-(`default_policy_path`), ``clip/synthetic_clip.pt`` (`DEFAULT_CLIP`)."""
+The default checkpoints are in the assets folder (`ASSETS`): the policies at scale in
+``policy/v2/`` (`DEFAULT_POLICIES`, `default_policy_path`: the HNR-lookahead default is the
+policy trained on ground-truth lookahead, run on HNR's predictions), the synthetic CLIP version 2
+``clip/synthetic_clip_v2.pt`` (`DEFAULT_CLIP`, for a policy that records none)."""
 
 from __future__ import annotations
 
@@ -25,10 +27,13 @@ from vln_policy.waypoints import load_waypoint_predictor
 __all__ = [
     "ASSETS",
     "DEFAULT_CLIP",
+    "DEFAULT_HNR",
+    "DEFAULT_POLICIES",
     "LEGACY_AGENT_SETTINGS",
     "RETIRED_AGENT_SETTINGS",
     "LoadedSetup",
     "auto_variant",
+    "check_hnr_clip",
     "build_models",
     "default_policy_path",
     "load_hnr",
@@ -38,7 +43,17 @@ __all__ = [
 ]
 
 ASSETS = assets_dir()  # $HNR_TAICHI_ASSETS, the checkout or the installed copy
-DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip.pt"
+DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip_v2.pt"
+DEFAULT_HNR = ASSETS / "hnr" / "hnr_small_v3.pt"  # trained on DEFAULT_CLIP's features
+
+#: the default policy of each variant, inside ``ASSETS / "policy"``: seed 0 of the policies at
+#: scale (``scripts/train_policies_v2.sh``); HNR lookahead runs the policy trained on
+#: ground-truth lookahead features (HNR's predictions stand in for them, as in the paper)
+DEFAULT_POLICIES = {
+    "single_view": "v2/policy_single_view_s0.pt",
+    "gt_lookahead": "v2/policy_gt_lookahead_s0.pt",
+    "hnr_lookahead": "v2/policy_gt_lookahead_s0.pt",
+}
 
 #: agent settings that earlier policy checkpoints record and the agent no longer has, with why
 RETIRED_AGENT_SETTINGS = {
@@ -72,9 +87,27 @@ def recorded_asset(spec: str | None) -> str | None:
     return str(inside) if inside.exists() else spec
 
 
+def check_hnr_clip(hnr: str | Path, clip: str) -> None:
+    """HNR predicts the features of one CLIP: raise ValueError naming both when the HNR
+    checkpoint records a CLIP file (its SHA-256) other than the ``clip`` spec the policy runs.
+    Nothing is checked where either side has no file (random weights, an open_clip tag)."""
+    from hnr_taichi.pretrain import clip_file_sha256
+
+    extra = load_checkpoint(hnr, expected_model="hnr").extra
+    want = extra.get("clip_sha256") if isinstance(extra, dict) else None
+    have = clip_file_sha256(clip)
+    if want and have and want != have:
+        raise ValueError(
+            f"--hnr: {str(hnr)!r} predicts the features of the CLIP {extra.get('clip')!r} "
+            f"(sha256 {want[:12]}...), but the policy runs the CLIP {clip!r} (sha256 "
+            f"{have[:12]}...): pass the HNR trained with that CLIP (--hnr) or its CLIP (--clip)"
+        )
+
+
 def default_policy_path(variant: str) -> Path:
-    """``assets/policy/policy_<variant>.pt``."""
-    return ASSETS / "policy" / f"policy_{variant}.pt"
+    """The shipped default policy of ``variant`` (`DEFAULT_POLICIES`)."""
+    checks.one_of("variant", variant, tuple(DEFAULT_POLICIES))
+    return ASSETS / "policy" / DEFAULT_POLICIES[variant]
 
 
 def build_models(
@@ -174,7 +207,11 @@ def load_setup(
         notes.append(
             f"policy: {path} (trained as {trained_variant}, {meta.get('iteration')} iterations)"
         )
-        if trained_variant and trained_variant != variant:
+        if (variant, trained_variant) == ("hnr_lookahead", "gt_lookahead"):
+            notes.append(
+                "policy: trained on ground-truth lookahead features, run on HNR's predictions"
+            )
+        elif trained_variant and trained_variant != variant:
             notes.append(
                 f"note: the policy was trained for {trained_variant!r}, run here as {variant!r}"
             )
@@ -186,7 +223,7 @@ def load_setup(
         )
     clip_spec = clip or recorded_asset(meta.get("clip"))
     if clip_spec is None:
-        clip_spec = "synthetic" if DEFAULT_CLIP.is_file() else "random"
+        clip_spec = str(DEFAULT_CLIP) if DEFAULT_CLIP.is_file() else "random"
         if clip_spec == "random":
             notes.append(
                 f"clip: MISSING {DEFAULT_CLIP} -> random CLIP weights (train the synthetic "
@@ -229,7 +266,10 @@ def load_setup(
     if variant == "hnr_lookahead":
         from hnr_taichi.model import HNR, HNRConfig
 
+        if hnr is None:  # the HNR the policy was trained with, else the shipped default
+            hnr = recorded_asset(meta.get("hnr")) or str(DEFAULT_HNR)
         if hnr is not None and Path(hnr).is_file():
+            check_hnr_clip(hnr, clip_spec)
             hnr_model = load_hnr(hnr)
             notes.append(f"hnr: {hnr} ({hnr_model.precision})")
         else:
@@ -265,14 +305,11 @@ def load_setup(
 
 def auto_variant(policy: Path | None) -> str:
     """The variant the given policy was trained for; without one, the method's own variant
-    (HNR lookahead) when its policy is shipped, else single-view."""
+    (HNR lookahead) when its default policy is shipped, else single-view."""
     path = policy
     if path is None:
-        path = next(
-            (p for p in map(default_policy_path, ("hnr_lookahead", "single_view")) if p.is_file()),
-            None,
-        )
-    if path is not None and Path(path).is_file():
+        return "hnr_lookahead" if default_policy_path("hnr_lookahead").is_file() else "single_view"
+    if Path(path).is_file():
         _, meta = load_policy_checkpoint(path)
         return meta.get("agent", {}).get("variant", "single_view")
     return "single_view"

@@ -19,6 +19,7 @@ from vln_policy.agent import VARIANTS
 from vln_policy.checkpoints import (
     ASSETS,
     DEFAULT_CLIP,
+    DEFAULT_HNR,
     LEGACY_AGENT_SETTINGS,
     RETIRED_AGENT_SETTINGS,
     LoadedSetup,
@@ -49,11 +50,10 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_EPISODES = ASSETS / "episodes" / "val_unseen.json.gz"
-DEFAULT_GROUND_TRUTH = ASSETS / "episodes" / "val_unseen_gt.json.gz"
-DEFAULT_HOUSES = ASSETS / "episodes" / "houses"
+DEFAULT_EPISODES = ASSETS / "episodes_v2" / "val_unseen.json.gz"
+DEFAULT_GROUND_TRUTH = ASSETS / "episodes_v2" / "val_unseen_gt.json.gz"
+DEFAULT_HOUSES = ASSETS / "episodes_v2" / "houses"
 DEFAULT_WAYPOINTS = ASSETS / "policy" / "waypoints.pt"
-DEFAULT_HNR = ASSETS / "hnr" / "hnr_small.pt"
 
 
 Flag = Annotated[bool, tyro.conf.FlagCreatePairsOff]
@@ -85,7 +85,7 @@ class ModelOptions:
 
     policy: Path | None = None  # policy checkpoint (None: assets/policy/policy_<variant>.pt)
     waypoints: Path = DEFAULT_WAYPOINTS  # waypoint predictor (missing: the occupancy-grid oracle)
-    hnr: Path = DEFAULT_HNR  # HNR checkpoint (hnr_lookahead)
+    hnr: Path | None = None  # HNR checkpoint for hnr_lookahead (None: the policy's, else v3)
     clip: str | None = None  # CLIP weights spec (None: the one the policy was trained with)
     waypoint_source: WaypointSource = "auto"  # candidate source (auto: the predictor if it exists)
     max_decisions: int = 15  # policy decisions per episode

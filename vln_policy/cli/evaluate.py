@@ -187,7 +187,7 @@ class EvalConfig(ModelOptions, SceneOptions):
     shard: Shard = None  # only the episodes k with k % N == I (after --limit)
     batch_size: int = 4  # episodes run in lock-step
     lookahead_ablation: Flag = False  # also the lookahead variants with candidate scores only
-    target_ablation: Flag = False  # also the hard-target assets/policy/policy_<variant>_hard.pt
+    target_ablation: Flag = False  # also assets/policy/v2/policy_<variant>_hard_s0.pt (hard target)
     label: str | None = None  # row label of the (single) configuration
     instructions: InstructionMode = "true"  # own instructions, another path's, or both runs
     swap_seed: int = 0  # seed of the donor choice (swapped instructions)
@@ -273,7 +273,7 @@ def _specs(args: EvalConfig) -> tuple[list[RunSpec], list[str]]:
         if args.lookahead_ablation and v != "single_view":
             specs.append(RunSpec(f"{LABELS[v]}, candidate scores only", v, args.policy, True))
         if args.target_ablation:
-            hard = ASSETS / "policy" / f"policy_{v}_hard.pt"
+            hard = ASSETS / "policy" / "v2" / f"policy_{v}_hard_s0.pt"
             if hard.is_file():
                 specs.append(RunSpec(f"{LABELS[v]}, hard target", v, hard, args.candidate_only))
             else:
