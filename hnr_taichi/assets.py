@@ -26,7 +26,7 @@ import os
 import warnings
 from pathlib import Path
 
-__all__ = ["ASSETS_ENV", "ASSETS_PACKAGE", "assets_dir"]
+__all__ = ["ASSETS_ENV", "ASSETS_PACKAGE", "assets_dir", "recorded_asset"]
 
 ASSETS_ENV = "HNR_TAICHI_ASSETS"  # environment variable naming the assets folder
 ASSETS_PACKAGE = "hnr_taichi_assets"  # the assets folder's name as installed package data
@@ -53,6 +53,20 @@ def assets_dir() -> Path:
         return checkout
     installed = _installed_assets()
     return installed if installed is not None else checkout
+
+
+def recorded_asset(spec: str | None) -> str | None:
+    """A file spec a checkpoint recorded at training time, usable from anywhere: a relative
+    ``assets/...`` path that does not exist from the working folder is taken inside
+    `assets_dir` (the checkout's or the installed copy) when it is there; every other spec (an
+    absolute or existing path, ``synthetic``, an open_clip tag, None) is returned as it is."""
+    if spec is None:
+        return None
+    path = Path(spec)
+    if path.is_absolute() or path.exists() or not path.parts or path.parts[0] != "assets":
+        return spec
+    inside = assets_dir().joinpath(*path.parts[1:])
+    return str(inside) if inside.exists() else spec
 
 
 def _installed_assets() -> Path | None:

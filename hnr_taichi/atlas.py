@@ -74,7 +74,7 @@ builder rebuilds it with a warning (or refuses, ``on_stale="refuse"``), the read
 
 Example::
 
-    cfg = AtlasConfig(clip="synthetic", spacing=0.5)
+    cfg = AtlasConfig(clip="synthetic_v2", spacing=0.5)
     build_atlas([AtlasHouse(seed=s, n_rooms=4) for s in range(2000, 2008)], cfg, "runs/atlas",
                 workers=2)
     atlas = HouseAtlas.open("runs/atlas", AtlasHouse(seed=2000, n_rooms=4), cfg)
@@ -165,7 +165,7 @@ _LOCK_NAME = ".atlas.lock"
 class AtlasConfig:
     """Settings of an atlas (all of them are recorded in, and checked against, every entry)."""
 
-    clip: str = "synthetic"  # CLIP weights for load_clip: "synthetic", a checkpoint path, ...
+    clip: str = "synthetic_v2"  # CLIP weights for load_clip: "synthetic_v2", a checkpoint path, ...
     clip_seed: int = 0  # seed of random CLIP weights (clip "random" only)
     spacing: float = 0.5  # metres between lattice points on the navigable floor
     n_headings: int = 24  # view directions per lattice point (24 = the agent's 15 deg turns)

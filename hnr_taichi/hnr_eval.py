@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from hnr_taichi import checks, geometry
+from hnr_taichi.assets import recorded_asset
 from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.model import HNR, HNRConfig
 from hnr_taichi.provenance import git_revision, read_versions
@@ -43,7 +44,7 @@ _MIN_DIST = 0.25  # nearest sampled candidate, metres
 class EvalConfig:
     """Settings of ``hnr-eval``."""
 
-    checkpoint: str = "assets/hnr/hnr_small.pt"  # HNR checkpoint (hnr_taichi.save_checkpoint)
+    checkpoint: str = "assets/hnr/hnr_small_v3.pt"  # HNR checkpoint (hnr_taichi.save_checkpoint)
     no_pos_checkpoint: str | None = None  # a model trained with use_pos_embedding=False
     k_checkpoints: tuple[str, ...] = ()  # "K=PATH" models trained with other K (e.g. 6=...)
     k_values: tuple[int, ...] = (1, 2, 4, 6)  # K nearest features at inference (ablation)
@@ -214,7 +215,7 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
                 f"eval_seed: held-out seeds [{cfg.eval_seed}, {cfg.eval_seed + cfg.n_houses}) "
                 f"overlap the checkpoint's training seeds [{lo}, {lo + len(train)})"
             )
-    clip_spec = cfg.clip or extra.get("clip") or "synthetic"
+    clip_spec = cfg.clip or recorded_asset(extra.get("clip")) or "synthetic"
     if encoder is None:
         encoder = build_clip_encoder(clip_spec, cfg.clip_seed)
     if encoder.embed_dim != model.cfg.feature_dim:

@@ -78,7 +78,7 @@ class PretrainConfig:
     """Settings of :func:`pretrain` (one field per command-line option of ``hnr-pretrain``)."""
 
     run_dir: str = "runs/hnr_pretrain"  # output folder: config, versions, log.jsonl, checkpoint
-    clip: str = "synthetic"  # CLIP weights for load_clip: "synthetic", "random", a path, ARCH:TAG
+    clip: str = "synthetic_v2"  # CLIP weights for load_clip: "synthetic_v2", "random", a path, ...
     clip_seed: int = 0  # seed of random CLIP weights (clip == "random" only)
     model: str = "small"  # HNR preset: "small" (CPU) or "paper"
     use_pos_embedding: bool = True  # relative positional embedding q_k (False: the ablation)
@@ -487,9 +487,9 @@ def pretrain(
 def clip_file_sha256(spec: str) -> str | None:
     """SHA-256 of the CLIP checkpoint file a spec names (``"synthetic"`` or a path); None for
     random weights or an open_clip tag. HNR predicts one CLIP's features: this ties the two."""
-    from hnr_taichi.clip.weights import synthetic_clip_path
+    from hnr_taichi.clip.weights import SYNTHETIC_SPECS, synthetic_clip_path
 
-    path = synthetic_clip_path() if spec == "synthetic" else Path(spec)
+    path = synthetic_clip_path(spec) if spec in SYNTHETIC_SPECS else Path(spec)
     return file_sha256(path) if path.is_file() else None
 
 

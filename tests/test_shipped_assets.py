@@ -63,3 +63,19 @@ def test_default_policies_load_with_their_clip_and_hnr_without_notes_on_settings
     assert (setup.models.hnr is not None) == (variant == "hnr_lookahead")
     if variant == "hnr_lookahead":
         assert any(str(DEFAULT_HNR) in n for n in setup.notes)
+
+
+def test_default_clip_spec_is_version_2_and_synthetic_stays_version_1():
+    """``synthetic_v2`` (the default spec) names the file HNR version 3 was trained against;
+    ``synthetic`` keeps naming version 1, which the version-1 checkpoints record."""
+    from hnr_taichi.clip import DEFAULT_CLIP_SPEC, load_clip, synthetic_clip_path
+
+    clip_dir = HNR_DIR.parent / "clip"
+    assert DEFAULT_CLIP_SPEC == "synthetic_v2"
+    assert synthetic_clip_path("synthetic_v2") == clip_dir / "synthetic_clip_v2.pt"
+    assert synthetic_clip_path() == clip_dir / "synthetic_clip.pt"
+    v3 = load_checkpoint(HNR_DIR / "hnr_small_v3.pt", expected_model="hnr")
+    assert clip_file_sha256(DEFAULT_CLIP_SPEC) == v3.extra["clip_sha256"]
+    assert load_clip().spec == "synthetic_v2"
+    with pytest.raises(ValueError, match="spec: expected one of"):
+        synthetic_clip_path("synthetic_v9")

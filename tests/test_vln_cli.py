@@ -251,7 +251,7 @@ def test_recorded_clip_path_resolves_inside_the_assets_folder(vln_cli_files, tmp
     assets = tmp_path / "assets_copy"
     (assets / "clip").mkdir(parents=True)
     (assets / "clip" / "mine.pt").write_bytes((r / "clip.pt").read_bytes())
-    monkeypatch.setattr(checkpoints, "ASSETS", assets)
+    monkeypatch.setenv("HNR_TAICHI_ASSETS", str(assets))
     monkeypatch.chdir(tmp_path)
     assert checkpoints.recorded_asset("assets/clip/mine.pt") == str(assets / "clip" / "mine.pt")
     assert checkpoints.recorded_asset("assets/clip/absent.pt") == "assets/clip/absent.pt"

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from hnr_taichi import checks
-from hnr_taichi.assets import assets_dir
+from hnr_taichi.assets import assets_dir, recorded_asset
 from hnr_taichi.checkpoint import load_checkpoint
 from vln_policy.agent import VARIANTS, AgentConfig, NavigationModels
 from vln_policy.model import POLICY_MODEL_NAME, PolicyConfig, PolicyModel
@@ -72,19 +72,6 @@ LEGACY_AGENT_SETTINGS = {
     "candidate_keeps_current_view": False,
     "lookahead_depth_resolution": 12,
 }
-
-
-def recorded_asset(spec: str | None) -> str | None:
-    """A file spec a checkpoint recorded at training time, usable from anywhere: a relative
-    ``assets/...`` path that does not exist from the working folder is taken inside `ASSETS`
-    (the checkout's or the installed copy); every other spec is returned as it is."""
-    if spec is None:
-        return None
-    path = Path(spec)
-    if path.is_absolute() or path.exists() or not path.parts or path.parts[0] != "assets":
-        return spec
-    inside = ASSETS.joinpath(*path.parts[1:])
-    return str(inside) if inside.exists() else spec
 
 
 def check_hnr_clip(hnr: str | Path, clip: str) -> None:

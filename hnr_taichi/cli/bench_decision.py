@@ -152,8 +152,8 @@ class DecisionBench(BenchOptions):
 
     out: Path = Path("outputs/bench_decision.json")  # the JSON report (written atomically)
     repeats: int = 5  # timed decisions per row
-    checkpoint: Path | None = None  # HNR checkpoint (None: the shipped assets/hnr/hnr_small.pt)
-    clip: str = "synthetic"  # CLIP weights (a load_clip spec: synthetic, random or a file)
+    checkpoint: Path | None = None  # HNR checkpoint (None: the shipped assets/hnr/hnr_small_v3.pt)
+    clip: str | None = None  # CLIP weights (a load_clip spec; None: the checkpoint's own CLIP)
     waypoints: Path | None = None  # waypoint predictor (None: assets/policy/waypoints.pt)
     house_seed: int = 5000  # held-out house seed
     n_rooms: int = 4  # rooms of that house
@@ -189,6 +189,20 @@ class DecisionBench(BenchOptions):
         return [d for d in self.dtypes.split(",") if d]
 
 
+def _recorded_clip(checkpoint: Path) -> str:
+    """The CLIP spec an HNR checkpoint records (its training's ``--clip``), found inside the
+    assets folder when it was recorded as ``assets/...``; ``synthetic`` when none is recorded."""
+    from hnr_taichi.assets import recorded_asset
+    from hnr_taichi.checkpoint import load_checkpoint
+
+    try:
+        extra = load_checkpoint(checkpoint, expected_model="hnr").extra
+    except OSError as exc:
+        raise ValueError(f"--checkpoint: cannot read {str(checkpoint)!r} ({exc})") from exc
+    spec = extra.get("clip") if isinstance(extra, dict) else None
+    return recorded_asset(spec) or "synthetic"
+
+
 def run(cfg: DecisionBench, argv: Sequence[str] = ()) -> int:
     """Run the decision benchmark of ``cfg``; ``argv`` (the options as typed) goes into the
     report. Returns 0."""
@@ -203,7 +217,8 @@ def run(cfg: DecisionBench, argv: Sequence[str] = ()) -> int:
     ht.init("cpu")
     from hnr_taichi.world import assets_dir
 
-    ckpt = cfg.checkpoint or assets_dir() / "hnr" / "hnr_small.pt"
+    ckpt = cfg.checkpoint or assets_dir() / "hnr" / "hnr_small_v3.pt"
+    clip = cfg.clip or _recorded_clip(ckpt)
     wp_path = cfg.waypoints or assets_dir() / "policy" / "waypoints.pt"
     try:
         from vln_policy.waypoints import load_waypoint_predictor
@@ -211,7 +226,7 @@ def run(cfg: DecisionBench, argv: Sequence[str] = ()) -> int:
         waypoints = load_waypoint_predictor(wp_path)
         t0 = time.perf_counter()
         state = episode_state(
-            cfg.house_seed, cfg.n_rooms, cfg.observed, cfg.candidates, cfg.clip, cfg.seed
+            cfg.house_seed, cfg.n_rooms, cfg.observed, cfg.candidates, clip, cfg.seed
         )
         setup_s = time.perf_counter() - t0
         base = HNR.load(ckpt).eval()

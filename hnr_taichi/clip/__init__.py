@@ -3,8 +3,9 @@
 - :class:`ClipEncoder` (:class:`ClipEncoderConfig`): ``[n_views, H, W, D]`` grid features
   (patch tokens -> ln_post -> proj), pooled embeddings of views and crops, text embeddings and
   per-token text features.
-- :func:`load_clip`: weights from ``"synthetic"`` (default, shipped in assets/), an open_clip
-  pretrained tag (``"ViT-B-32:openai"``), a local checkpoint, or ``"random"`` (tests).
+- :func:`load_clip`: weights from ``"synthetic_v2"`` (:data:`DEFAULT_CLIP_SPEC`, shipped in
+  assets/) or its version 1 ``"synthetic"``, an open_clip pretrained tag
+  (``"ViT-B-32:openai"``), a local checkpoint, or ``"random"`` (tests).
 - :data:`SYNTHETIC_CLIP_CONFIG`: the small open_clip config of the synthetic CLIP (7 x 7 grid,
   D = 512) and :func:`clip_parameter_count`.
 """
@@ -27,6 +28,8 @@ from hnr_taichi.clip.encoder import (
 )
 from hnr_taichi.clip.weights import (
     CLIP_MODEL_NAME,
+    DEFAULT_CLIP_SPEC,
+    SYNTHETIC_SPECS,
     ClipWeightsUnavailableError,
     LoadedClip,
     infer_clip_config,
@@ -38,6 +41,8 @@ from hnr_taichi.clip.weights import (
 
 __all__ = [
     "CLIP_MODEL_NAME",
+    "DEFAULT_CLIP_SPEC",
+    "SYNTHETIC_SPECS",
     "SYNTHETIC_CLIP_CONFIG",
     "SYNTHETIC_CLIP_NAME",
     "ClipEncoder",

@@ -56,7 +56,7 @@ _INTERPOLATIONS = {"bicubic": "bicubic", "bilinear": "bilinear", "nearest": "nea
 class ClipEncoderConfig:
     """Configuration of a :class:`ClipEncoder`."""
 
-    spec: str = "synthetic"  # weights: "synthetic", "random", "ARCH:TAG", or a checkpoint path
+    spec: str = "synthetic_v2"  # weights: "synthetic_v2", "random", "ARCH:TAG", or a file
     device: str = "cpu"  # torch device of the model
     precision: str = "fp32"  # "fp32" (reference) or "bf16" (torch.autocast)
     batch_size: int = 64  # images per forward pass

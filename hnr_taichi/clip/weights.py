@@ -2,8 +2,11 @@
 
 A weights *spec* is one of:
 
-- ``"synthetic"`` (the default): the small CLIP trained on the synthetic world, shipped as
-  ``assets/clip/synthetic_clip.pt`` (see :func:`synthetic_clip_path`);
+- ``"synthetic_v2"`` (the default, :data:`DEFAULT_CLIP_SPEC`): the small CLIP trained on the
+  synthetic world of per-category furniture (mesh version 2), shipped as
+  ``assets/clip/synthetic_clip_v2.pt``; ``"synthetic"``: its version 1, trained on the box
+  furniture of mesh version 1, ``assets/clip/synthetic_clip.pt`` (what the checkpoints trained
+  against version 1 record; see :func:`synthetic_clip_path`);
 - ``"random"`` or ``"random:ARCH"``: random weights of the synthetic config or of an open_clip
   architecture (only when asked for explicitly; for tests);
 - ``"ARCH:TAG"``, an open_clip pretrained tag such as ``"ViT-B-32:openai"``: taken from the
@@ -40,6 +43,8 @@ from hnr_taichi.clip.configs import SYNTHETIC_CLIP_CONFIG, build_clip_model, syn
 
 __all__ = [
     "CLIP_MODEL_NAME",
+    "DEFAULT_CLIP_SPEC",
+    "SYNTHETIC_SPECS",
     "ClipWeightsUnavailableError",
     "LoadedClip",
     "synthetic_clip_path",
@@ -52,7 +57,12 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 CLIP_MODEL_NAME = "clip"  # model_name of CLIP checkpoints in hnr_taichi.checkpoint's format
-_SYNTHETIC_RELATIVE = Path("clip") / "synthetic_clip.pt"
+#: the shipped synthetic CLIPs by spec, inside the assets folder
+SYNTHETIC_SPECS = {
+    "synthetic": Path("clip") / "synthetic_clip.pt",
+    "synthetic_v2": Path("clip") / "synthetic_clip_v2.pt",
+}
+DEFAULT_CLIP_SPEC = "synthetic_v2"  # the spec every command defaults to
 _PROBE_TIMEOUT_S = 5.0
 _DEFAULT_PREPROCESS = {
     "mean": tuple(open_clip.OPENAI_DATASET_MEAN),
@@ -87,19 +97,22 @@ class LoadedClip:
     config: dict[str, Any] | None = None
 
 
-def synthetic_clip_path() -> Path:
-    """Where the shipped synthetic CLIP checkpoint lives (``assets/clip/synthetic_clip.pt``)."""
-    return assets_dir() / _SYNTHETIC_RELATIVE
+def synthetic_clip_path(spec: str = "synthetic") -> Path:
+    """Where a shipped synthetic CLIP checkpoint lives: ``assets/clip/synthetic_clip.pt`` for
+    ``"synthetic"`` (version 1), ``assets/clip/synthetic_clip_v2.pt`` for ``"synthetic_v2"``."""
+    if spec not in SYNTHETIC_SPECS:
+        raise ValueError(f"spec: expected one of {sorted(SYNTHETIC_SPECS)}, got {spec!r}")
+    return assets_dir() / SYNTHETIC_SPECS[spec]
 
 
 def load_clip(
-    spec: str = "synthetic", device: str | torch.device = "cpu", *, seed: int = 0
+    spec: str = DEFAULT_CLIP_SPEC, device: str | torch.device = "cpu", *, seed: int = 0
 ) -> LoadedClip:
     """Load CLIP weights from a spec (see the module docstring for the forms).
 
     Args:
-        spec: ``"synthetic"``, ``"random"``, ``"random:ARCH"``, ``"ARCH:TAG"``, a checkpoint
-            path or ``"ARCH:PATH"``.
+        spec: ``"synthetic_v2"``, ``"synthetic"``, ``"random"``, ``"random:ARCH"``,
+            ``"ARCH:TAG"``, a checkpoint path or ``"ARCH:PATH"``.
         device: torch device for the model.
         seed: seed of the random weights (``"random"`` specs only; the global RNG is untouched).
 
@@ -116,8 +129,8 @@ def load_clip(
     spec = spec.strip()
     if not spec:
         raise ValueError("spec must be a non-empty str, got ''")
-    if spec == "synthetic":
-        return _load_synthetic(device)
+    if spec in SYNTHETIC_SPECS:
+        return _load_synthetic(device, spec)
     if spec == "random":
         return random_clip(device=device, seed=seed)
     if spec.startswith("random:"):
@@ -175,17 +188,18 @@ def _check_arch(arch: str, spec: str) -> None:
 # ----------------------------------------------------------------------------- synthetic
 
 
-def _load_synthetic(device: str | torch.device) -> LoadedClip:
-    path = synthetic_clip_path()
+def _load_synthetic(device: str | torch.device, spec: str = "synthetic") -> LoadedClip:
+    path = synthetic_clip_path(spec)
     if not path.is_file():
         raise FileNotFoundError(
             f"the shipped synthetic CLIP checkpoint {str(path)!r} does not exist. Create it by "
             f"training the synthetic CLIP on the synthetic world (scripts/train_synthetic_clip.py, "
             f"which saves with hnr_taichi.clip.save_clip), point ${ASSETS_ENV} at a folder "
-            f"holding clip/synthetic_clip.pt, or choose other weights: an open_clip tag such as "
+            f"holding {SYNTHETIC_SPECS[spec].as_posix()}, or choose other weights: an open_clip "
+            f"tag such as "
             f"'ViT-B-32:openai', a checkpoint path, or 'random' (tests only)"
         )
-    loaded = _load_local(path, device, spec="synthetic")
+    loaded = _load_local(path, device, spec=spec)
     return loaded
 
 

@@ -54,7 +54,7 @@ class EvalConfig:
     """Zero-shot evaluation of a CLIP on object crops of held-out houses."""
 
     data: DataConfig = field(default_factory=DataConfig)  # which held-out houses (and cache)
-    weights: str = "synthetic"  # load_clip spec: "synthetic", a checkpoint path, "random", ...
+    weights: str = "synthetic_v2"  # load_clip spec: "synthetic_v2", a checkpoint path, "random"
     prompt: str = EVAL_TEMPLATE  # zero-shot prompt, "{category}" is replaced
     pair_prompt: str = EVAL_PAIR_TEMPLATE  # colour + category prompt ("{colour}", "{category}")
     room_prompt: str = EVAL_ROOM_TEMPLATE  # room type of a whole view ("{room}")

@@ -48,7 +48,7 @@ class LookaheadDepthConfig:
     houses_dir: Path = DEFAULT_HOUSES  # folder of house specs / meshes
     hnr: Path = DEFAULT_HNR  # HNR checkpoint
     waypoints: Path = DEFAULT_WAYPOINTS  # waypoint predictor checkpoint
-    clip: str = "synthetic"  # CLIP weights spec (hnr_taichi.clip.load_clip)
+    clip: str = "synthetic_v2"  # CLIP weights spec (hnr_taichi.clip.load_clip)
     limit: int = 40  # the first N episodes
     observed: int = 2  # observed reference-path nodes before the predicted one
     resolutions: tuple[int, ...] = (8, 12, 16)  # sides of HNR's RGB-D depth per view
