@@ -11,6 +11,9 @@
 #   INSTRUCTIONS [both]  HNR [assets/hnr/hnr_small_v3.pt]
 #   HNR_POLICY [gt_lookahead: hnr_lookahead runs the <HNR_POLICY>_s<seed> policy on HNR's
 #   predicted features]
+#   TARGET [soft; hard: the hard-target policies <variant>_hard_s<seed>]
+#   CANDIDATE_ONLY [0; 1: candidate scores only, no path-branch max over lookahead nodes]
+#   Rows are labelled "<variant>[ hard][ cand] s<seed>", folders <variant>[_hard][_cand]_s<seed>_<shard>.
 # Example:
 #   VARIANTS=single_view SEEDS=0 LIMIT=60 bash scripts/eval_policies_v2.sh   # a quick look
 set -euo pipefail
@@ -25,6 +28,10 @@ LIMIT=${LIMIT:-}
 INSTRUCTIONS=${INSTRUCTIONS:-both}
 HNR=${HNR:-assets/hnr/hnr_small_v3.pt}
 HNR_POLICY=${HNR_POLICY:-gt_lookahead}
+TARGET=${TARGET:-soft}
+CANDIDATE_ONLY=${CANDIDATE_ONLY:-0}
+case "$TARGET" in soft) suffix="" tag="" ;; hard) suffix="_hard" tag=" hard" ;; *) echo "TARGET: expected soft or hard, got $TARGET" >&2; exit 2 ;; esac
+case "$CANDIDATE_ONLY" in 0) ;; 1) ;; *) echo "CANDIDATE_ONLY: expected 0 or 1, got $CANDIDATE_ONLY" >&2; exit 2 ;; esac
 EPISODES=assets/episodes_v2/val_unseen.json.gz
 export OMP_NUM_THREADS=1
 mkdir -p "$OUT"
@@ -37,7 +44,9 @@ for seed in $SEEDS; do
     trained=$variant
     extra=()
     if [ "$variant" = hnr_lookahead ]; then trained=$HNR_POLICY; extra=(--hnr "$HNR"); fi
-    policy="$RUNS/${trained}_s$seed/policy.pt"
+    policy="$RUNS/${trained}${suffix}_s$seed/policy.pt"
+    name="$variant$suffix" label="$variant$tag"
+    if [ "$CANDIDATE_ONLY" = 1 ]; then extra+=(--candidate-only); name+="_cand" label+=" cand"; fi
     if [ ! -f "$policy" ]; then
       log "skipping $variant seed $seed: $policy not found (train it first)"
       continue
@@ -45,13 +54,13 @@ for seed in $SEEDS; do
     if [ -n "$LIMIT" ]; then extra+=(--limit "$LIMIT"); fi
     pids=()
     for ((i = 0; i < SHARDS; i++)); do
-      dir="$OUT/${variant}_s${seed}_$i"
+      dir="$OUT/${name}_s${seed}_$i"
       folders+=("$dir")
       if [ -f "$dir/results.json" ]; then continue; fi
       log "vln-eval $variant seed $seed shard $i/$SHARDS -> $dir"
       "$BIN/vln-eval" --episodes "$EPISODES" --houses-dir assets/episodes_v2/houses \
         --waypoints assets/policy/waypoints.pt --max-decisions 10 --variants "$variant" \
-        --policy "$policy" --label "$variant s$seed" --instructions "$INSTRUCTIONS" \
+        --policy "$policy" --label "$label s$seed" --instructions "$INSTRUCTIONS" \
         --shard "$i/$SHARDS" --quiet --out "$dir" "${extra[@]}" > "$dir.log" 2>&1 &
       pids+=($!)
     done
@@ -62,6 +71,9 @@ if [ ${#folders[@]} -eq 0 ]; then
   log "no policy to evaluate"
   exit 1
 fi
-log "merge -> $OUT/pooled"
-"$BIN/vln-eval" --merge "${folders[@]}" --pool-seeds --out "$OUT/pooled"
+# the pooled report holds every finished shard under OUT (this run's and earlier ones)
+done_dirs=()
+for f in "$OUT"/*_s*_*/results.json; do [ -f "$f" ] && done_dirs+=("$(dirname "$f")"); done
+log "merge ${#done_dirs[@]} shards -> $OUT/pooled"
+"$BIN/vln-eval" --merge "${done_dirs[@]}" --pool-seeds --out "$OUT/pooled"
 log "done"

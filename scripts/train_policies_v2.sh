@@ -10,9 +10,11 @@
 #   VARIANTS ["single_view gt_lookahead"]  SEEDS ["0 1 2"]  ITERATIONS [1250]
 #   BATCH [8 per rank: 16 episodes per iteration, 20,000 episodes in 1,250 iterations]
 #   NPROC [2]  HNR [assets/hnr/hnr_small_v3.pt, for VARIANTS containing hnr_lookahead]
+#   TARGET [soft; hard: the hard-target ablation, runs named <variant>_hard_s<seed>]
 # Example:
 #   bash scripts/train_policies_v2.sh                      # everything, in order
 #   VARIANTS=single_view SEEDS=0 bash scripts/train_policies_v2.sh
+#   VARIANTS=single_view SEEDS=0 TARGET=hard bash scripts/train_policies_v2.sh   # the ablation
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -25,6 +27,8 @@ ITERATIONS=${ITERATIONS:-1250}
 BATCH=${BATCH:-8}
 NPROC=${NPROC:-2}
 HNR=${HNR:-assets/hnr/hnr_small_v3.pt}
+TARGET=${TARGET:-soft}
+case "$TARGET" in soft) suffix="" ;; hard) suffix="_hard" ;; *) echo "TARGET: expected soft or hard, got $TARGET" >&2; exit 2 ;; esac
 CLIP=assets/clip/synthetic_clip_v2.pt
 export OMP_NUM_THREADS=1
 
@@ -51,14 +55,15 @@ log "atlas (${stores[*]}) -> $ATLAS"
 #    matching; evaluation (vln-eval) renders live and never reads the atlas
 for seed in $SEEDS; do
   for variant in $VARIANTS; do
-    run="$OUT/${variant}_s$seed"
+    run="$OUT/${variant}${suffix}_s$seed"
     extra=()
     if [ "$variant" = hnr_lookahead ]; then extra=(--hnr "$HNR"); fi
     log "policy $variant seed $seed -> $run"
     "$BIN/torchrun" --standalone --nproc-per-node "$NPROC" -m vln_policy.cli.train policy \
       --episodes "$DATA/train.json.gz" --houses-dir "$DATA/houses" --atlas "$ATLAS" \
       --controller graph --clip "$CLIP" --waypoints assets/policy/waypoints.pt \
-      --variant "$variant" --seed "$seed" --iterations "$ITERATIONS" --batch-size "$BATCH" \
+      --variant "$variant" --target "$TARGET" --seed "$seed" --iterations "$ITERATIONS" \
+      --batch-size "$BATCH" \
       --teacher-start 1.0 --teacher-end 0.5 --teacher-decay-iterations $((ITERATIONS * 4 / 5)) \
       --match-weight 0.5 --checkpoint-every 25 --no-progress --out "$run" "${extra[@]}"
   done
