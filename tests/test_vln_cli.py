@@ -267,6 +267,28 @@ def test_recorded_clip_path_resolves_inside_the_assets_folder(vln_cli_files, tmp
     assert loaded.clip_spec == str(assets / "clip" / "mine.pt")
 
 
+def test_decision_budget_is_the_policy_s_own_unless_given(vln_cli_files, tmp_path):
+    """Without --max-decisions a policy runs with the budget it was trained with (its recorded
+    AgentConfig.max_decisions); a given budget wins; a policy recording none gets 15."""
+    from vln_policy.checkpoints import FALLBACK_MAX_DECISIONS, load_setup
+
+    r = vln_cli_files["root"]
+    clip = ClipEncoder(random_clip(tiny_clip_config(), seed=0))
+    agent = dataclasses.asdict(
+        AgentConfig(variant="single_view", waypoint_source="occupancy", max_decisions=7)
+    )
+    policy = tmp_path / "p.pt"
+    save_policy(policy, tiny_policy(clip), {"agent": agent, "clip": str(r / "clip.pt")})
+    kw = {"waypoint_source": "occupancy"}
+    assert load_setup("single_view", policy, None, None, None, **kw).config.max_decisions == 7
+    given = load_setup("single_view", policy, None, None, None, max_decisions=3, **kw)
+    assert given.config.max_decisions == 3
+    bare = tmp_path / "bare.pt"
+    save_policy(bare, tiny_policy(clip), {"clip": str(r / "clip.pt")})
+    loaded = load_setup("single_view", bare, None, None, None, **kw)
+    assert loaded.config.max_decisions == FALLBACK_MAX_DECISIONS == 15
+
+
 def test_hnr_of_another_clip_is_refused_and_the_policy_s_own_hnr_is_the_default(
     vln_cli_files, tmp_path
 ):

@@ -29,6 +29,7 @@ __all__ = [
     "DEFAULT_CLIP",
     "DEFAULT_HNR",
     "DEFAULT_POLICIES",
+    "FALLBACK_MAX_DECISIONS",
     "LEGACY_AGENT_SETTINGS",
     "RETIRED_AGENT_SETTINGS",
     "LoadedSetup",
@@ -45,6 +46,8 @@ __all__ = [
 ASSETS = assets_dir()  # $HNR_TAICHI_ASSETS, the checkout or the installed copy
 DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip_v2.pt"
 DEFAULT_HNR = ASSETS / "hnr" / "hnr_small_v3.pt"  # trained on DEFAULT_CLIP's features
+
+FALLBACK_MAX_DECISIONS = 15  # decision budget of a policy that records none (or a random one)
 
 #: the default policy of each variant, inside ``ASSETS / "policy"``: seed 0 of the policies at
 #: scale (``scripts/train_policies_v2.sh``); HNR lookahead runs the policy trained on
@@ -171,7 +174,7 @@ def load_setup(
     hnr: Path | None,
     clip: str | None,
     waypoint_source: str = "auto",
-    max_decisions: int = 15,
+    max_decisions: int | None = None,
     candidate_only: bool = False,
     seed: int = 0,
     **agent_overrides: Any,
@@ -281,7 +284,7 @@ def load_setup(
     agent_kw.update(
         variant=variant,
         waypoint_source=source,
-        max_decisions=max_decisions,
+        max_decisions=max_decisions or agent_kw.get("max_decisions") or FALLBACK_MAX_DECISIONS,
         branch_max=not candidate_only,
     )
     agent_kw.update(agent_overrides)

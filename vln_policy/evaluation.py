@@ -424,6 +424,7 @@ def run_configuration(
         "candidate_only": spec.candidate_only,
         "instructions": spec.instructions,
         "policy": str(setup.policy_path) if setup.policy_path else None,
+        "max_decisions": setup.config.max_decisions,
         "notes": setup.notes,
         "summary": summary.as_dict(),
         "seconds_per_step": seconds / max(1, decisions),

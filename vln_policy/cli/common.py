@@ -88,13 +88,14 @@ class ModelOptions:
     hnr: Path | None = None  # HNR checkpoint for hnr_lookahead (None: the policy's, else v3)
     clip: str | None = None  # CLIP weights spec (None: the one the policy was trained with)
     waypoint_source: WaypointSource = "auto"  # candidate source (auto: the predictor if it exists)
-    max_decisions: int = 15  # policy decisions per episode
+    max_decisions: int | None = None  # decisions per episode (None: the policy's, else 15)
     candidate_only: Flag = False  # score candidates only (no path-branch max over lookahead nodes)
     seed: int = 0  # seed of the random fallback weights
 
     def __post_init__(self) -> None:
         checks.one_of("--waypoint-source", self.waypoint_source, get_args(WaypointSource))
-        checks.integer("--max-decisions", self.max_decisions, minimum=1, wrong_type=ValueError)
+        if self.max_decisions is not None:
+            checks.integer("--max-decisions", self.max_decisions, minimum=1, wrong_type=ValueError)
         checks.integer("--seed", self.seed, wrong_type=ValueError)
         if self.clip is not None:
             checks.text(

@@ -389,7 +389,7 @@ def _main(args: EvalConfig) -> int:
         "instructions": args.instructions,
         "shard": args.shard,
         "limit": args.limit,
-        "max_decisions": args.max_decisions,
+        "max_decisions": args.max_decisions,  # None: each policy's own (rows' max_decisions)
         "notes": notes,
         "configurations": rows,
         "seconds": time.perf_counter() - t0,
