@@ -258,7 +258,7 @@ def load_setup(
 
         if hnr is None:  # the HNR the policy was trained with, else the shipped default
             hnr = recorded_asset(meta.get("hnr")) or str(DEFAULT_HNR)
-        if hnr is not None and Path(hnr).is_file():
+        if Path(hnr).is_file():
             check_hnr_clip(hnr, clip_spec)
             hnr_model = load_hnr(hnr)
             notes.append(f"hnr: {hnr} ({hnr_model.precision})")
