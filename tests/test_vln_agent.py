@@ -243,3 +243,55 @@ def test_lookahead_depth_evaluation_rows(world, clip):
     assert {(1, 12, 56, 56), (1, 12, 32, 32), (1, 12, 16, 16)} == set(wp.seen)
     with pytest.raises(ValueError, match="observed"):
         evaluate_lookahead_depth(eps, lambda ep: world, clip, hnr, wp, observed=0)
+
+
+def test_rule_comparison_predicts_the_candidate_only_run(world, clip, episode):
+    """Every evaluated decision with lookahead nodes records whether the path-branch max and
+    the candidate-only rule disagree; the first decision (the same map in both runs) takes
+    the same action in the two runs exactly when the record says they agree."""
+    runs = [
+        _agent(clip, "gt_lookahead", max_decisions=2, branch_max=b).run(
+            [VLNEnv(world, episode, ENV)]
+        )[0]
+        for b in (True, False)
+    ]
+    first = [r.steps[0] for r in runs]
+    for st in first:
+        assert st.rules_differ is not None and st.branches >= 1
+        assert 0 <= st.lookahead_leads <= st.branches
+    assert first[0].rules_differ == first[1].rules_differ
+    assert first[0].lookahead_leads == first[1].lookahead_leads
+    same = first[0].action == first[1].action and (
+        first[0].target is None or np.allclose(first[0].target, first[1].target)
+    )
+    assert same == (not first[0].rules_differ)
+
+
+def test_single_view_records_no_rule_comparison(single_view_result):
+    assert all(
+        s.rules_differ is None and s.lookahead_leads is None for s in single_view_result.steps
+    )
+
+
+@pytest.mark.parametrize("branch_max", [True, False])
+def test_rule_comparison_counts_a_leading_lookahead_node(clip, branch_max):
+    """Candidates 1 and 2, lookahead node 3 under candidate 1 scoring above both: the
+    path-branch max moves to candidate 1, the candidate-only rule to candidate 2."""
+    from types import SimpleNamespace
+
+    from vln_policy.agent import StepRecord
+    from vln_policy.model import PolicyOutput, path_branch_scores
+
+    agent = _agent(clip, "gt_lookahead", branch_max=branch_max, no_stop_decisions=0)
+    kinds = torch.tensor([[int(NodeKind.VISITED), 1, 1, int(NodeKind.LOOKAHEAD)]])
+    mask = torch.ones_like(kinds, dtype=torch.bool)
+    node = torch.tensor([[-math.inf, 0.0, 1.0, 3.0]])
+    branch = path_branch_scores(node, kinds, torch.tensor([[-1, -1, -1, 1]]), mask)
+    stop = torch.tensor([[-5.0]])
+    out = PolicyOutput(torch.cat([stop, node], 1), torch.cat([stop, branch], 1), None)
+    batch = SimpleNamespace(kinds=kinds, mask=mask)
+    _, act = agent._action_scores(out, batch, 0)
+    rec = StepRecord(np.zeros(3), np.zeros((2, 3)), np.zeros((1, 3)), "", None, 0.0)
+    agent._compare_rules(out, batch, 0, act, [rec])
+    assert (rec.branches, rec.lookahead_leads, rec.rules_differ) == (2, 1, True)
+    assert int(act.argmax()) == (2 if branch_max else 3)  # node 1 or node 2 (index + 1)

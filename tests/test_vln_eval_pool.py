@@ -340,3 +340,35 @@ def _expected_report(folders: list[Path], out: Path) -> dict:
     aside.mkdir()
     evaluation.write_report(aside, rep, "eps.json.gz", N_BOOT)
     return rep
+
+
+def test_rule_comparison_is_summed_over_merged_shards(tmp_path):
+    """Episodes that record the path-branch max against the candidate-only rule: the merged
+    row sums them over its shards and the markdown says so; rows without them say nothing."""
+    shards = []
+    for k in range(2):
+        row = _row("gt s0", 10)
+        row["episodes"] = row["episodes"][6 * k : 6 * (k + 1)]
+        for e in row["episodes"]:
+            e.update(
+                lookahead_decisions=4, rules_differ=1, lookahead_branches=10, lookahead_leads=2
+            )
+        folder = _run_folder(tmp_path, f"shard{k}", [row])
+        rep = json.loads((folder / "results.json").read_text())
+        (folder / "results.json").write_text(json.dumps({**rep, "shard": [k, 2]}))
+        shards.append(folder)
+    shards.append(_run_folder(tmp_path, "sv", [_row("sv s0", 0)]))
+    out = tmp_path / "out"
+    out.mkdir()
+    evaluation.write_report(out, evaluation.merge_reports(shards, N_BOOT), "eps.json.gz", N_BOOT)
+    rows = _by_name(json.loads((out / "results.json").read_text()))
+    assert rows["gt s0"]["lookahead_rules"] == {
+        "lookahead_decisions": 48,
+        "rules_differ": 12,
+        "lookahead_branches": 120,
+        "lookahead_leads": 24,
+    }
+    assert "lookahead_rules" not in rows["sv s0"]
+    md = (out / "results.md").read_text()
+    assert "chose differently at 12 of 48 decisions with lookahead nodes (25.0 %)" in md
+    assert "in 24 of 120 branches (20.0 %)" in md

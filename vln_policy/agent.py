@@ -213,6 +213,13 @@ class StepRecord:
     action: str  # "stop" or "move"
     target: np.ndarray | None  # [3] where the agent went (None for stop)
     seconds: float  # wall time of the decision (perception + policy + move), shared in a batch
+    # with lookahead nodes on the map (else None): the candidate nodes on the map (branches),
+    # how many of them have a path-branch max that is a lookahead node's score (above the
+    # candidate's own), and whether the path-branch max and the candidate-only rule choose
+    # different actions at this decision
+    branches: int | None = None
+    lookahead_leads: int | None = None
+    rules_differ: bool | None = None
 
 
 @dataclass
@@ -680,6 +687,8 @@ class LookaheadAgent:
         out = policy(words_all[idx], tmask[idx], batch, *self._instruction_index(idx))
         scores, act_scores = self._action_scores(out, batch, decision)
         result = _Decision(act_scores, act_scores.argmax(dim=1), [e.tmap for e in active], records)
+        if not train:
+            self._compare_rules(out, batch, decision, act_scores, records)
         if trace:
             result.traces = [
                 self._trace(ep, decision, *pending[j], act_scores[j]) for j, ep in enumerate(active)
@@ -808,18 +817,46 @@ class LookaheadAgent:
                 tmap.add_lookahead(cid, look_pos[sel], [nodes.lookahead_features[i] for i in sel])
         return nodes, cand_ids
 
+    def _compare_rules(
+        self,
+        out: Any,
+        batch: Any,
+        decision: int,
+        act_scores: torch.Tensor,
+        records: list[StepRecord],
+    ) -> None:
+        """Fill each record's ``branches``, ``lookahead_leads`` and ``rules_differ`` (maps with
+        lookahead nodes only): the measurement behind the candidate-only ablation, taken at
+        every evaluated decision whichever rule acts."""
+        kinds, mask = batch.kinds.long(), batch.mask.bool()
+        has_look = ((kinds == int(NodeKind.LOOKAHEAD)) & mask).any(dim=1)
+        if not bool(has_look.any()):
+            return
+        is_cand = (kinds == int(NodeKind.CANDIDATE)) & mask
+        node, branch = out.logits[:, 1:].detach(), out.branch_logits[:, 1:].detach()
+        leads = (is_cand & (branch > node)).sum(dim=1)
+        _, other = self._action_scores(out, batch, decision, branch_max=not self.config.branch_max)
+        differ = act_scores.argmax(dim=1) != other.argmax(dim=1)
+        for j, rec in enumerate(records):
+            if bool(has_look[j]):
+                rec.branches = int(is_cand[j].sum())
+                rec.lookahead_leads = int(leads[j])
+                rec.rules_differ = bool(differ[j])
+
     def _action_scores(
-        self, out: Any, batch: Any, decision: int
+        self, out: Any, batch: Any, decision: int, branch_max: bool | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(scores, act_scores)``: the differentiable action scores of the configured rule
-        (STOP against the candidates, the paper's path-branch max, or candidates only) and
-        their detached copy with STOP masked in the first ``no_stop_decisions`` decisions."""
+        (STOP against the candidates, the paper's path-branch max, or candidates only;
+        ``branch_max`` overrides the configuration's choice) and their detached copy with
+        STOP masked in the first ``no_stop_decisions`` decisions."""
         cfg = self.config
-        if cfg.branch_max and cfg.stop_against == "candidates":
+        branch_max = cfg.branch_max if branch_max is None else branch_max
+        if branch_max and cfg.stop_against == "candidates":
             scores = stop_then_branch_log_probs(
                 out.logits, out.branch_logits, batch.kinds, batch.mask
             )
-        elif cfg.branch_max:
+        elif branch_max:
             scores = out.branch_logits
         else:
             is_cand = (batch.kinds == int(NodeKind.CANDIDATE)) & batch.mask

@@ -409,6 +409,14 @@ def run_configuration(
                 "n_actions": r.n_actions,
                 **(r.metrics.as_dict() if hasattr(r.metrics, "as_dict") else {}),
             }
+            looked = [st for st in r.steps if st.rules_differ is not None]
+            if looked:  # lookahead nodes on the map: the two rules compared
+                record.update(
+                    lookahead_decisions=len(looked),
+                    rules_differ=sum(bool(st.rules_differ) for st in looked),
+                    lookahead_leads=sum(int(st.lookahead_leads or 0) for st in looked),
+                    lookahead_branches=sum(int(st.branches or 0) for st in looked),
+                )
             if swapped:
                 record["instruction_from"] = swap.donors[r.episode_id]
             per_episode.append(record)
@@ -435,6 +443,18 @@ def run_configuration(
         ids = [ep.episode_id for ep in episodes]
         row["instruction_swap"] = swap.restricted(ids).as_dict()
     return row
+
+
+def lookahead_rule_stats(row: dict[str, Any]) -> dict[str, int] | None:
+    """The path-branch max against the candidate-only rule over a row's episodes: decisions
+    with lookahead nodes on the map, those at which the two rules choose different actions,
+    the candidates' branches there and those whose max is a lookahead node's score. None for
+    a row without such decisions (single-view, pooled rows, reports from before the count)."""
+    eps = [e for e in row.get("episodes", []) if "lookahead_decisions" in e]
+    if not eps:
+        return None
+    keys = ("lookahead_decisions", "rules_differ", "lookahead_branches", "lookahead_leads")
+    return {k: sum(int(e[k]) for e in eps) for k in keys}
 
 
 def is_skipped(reason: str) -> bool:
@@ -474,6 +494,10 @@ def write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: in
     from hnr_taichi.files import atomic_write_bytes, atomic_write_json
 
     rows = report["configurations"]
+    for r in rows:
+        stats = lookahead_rule_stats(r)
+        if stats is not None:
+            r["lookahead_rules"] = stats
     diff_rows = _difference_rows(report)
     report["paired_differences"] = paired_differences(diff_rows, n_bootstrap)
     report["instruction_differences"] = instruction_differences(diff_rows, n_bootstrap)
@@ -519,6 +543,16 @@ def write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: in
                 f"{swap['min_goal_distance_m']:g} m away (straight line), swap seed "
                 f"{swap['seed']}; {len(swap['donors'])} episodes swapped, "
                 f"{len(swap['skipped'])} skipped (no donor)"
+            )
+        rules = r.get("lookahead_rules")
+        if rules is not None:
+            d, b = rules["lookahead_decisions"], rules["lookahead_branches"]
+            notes.append(
+                f"path-branch max and candidate-only rule chose differently at "
+                f"{rules['rules_differ']} of {d} decisions with lookahead nodes "
+                f"({100 * rules['rules_differ'] / d:.1f} %); a lookahead node's score led its "
+                f"branch in {rules['lookahead_leads']} of {b} branches "
+                f"({100 * rules['lookahead_leads'] / max(1, b):.1f} %)"
             )
         md += f"\n- {r['name']}: " + "; ".join(notes)
     atomic_write_bytes(out / "results.md", (md + "\n").encode())
