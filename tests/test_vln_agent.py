@@ -259,6 +259,7 @@ def test_rule_comparison_predicts_the_candidate_only_run(world, clip, episode):
     for st in first:
         assert st.rules_differ is not None and st.branches >= 1
         assert 0 <= st.lookahead_leads <= st.branches
+        assert st.lookahead_leads == sum(m > 0 for m in st.lookahead_margins)
     assert first[0].rules_differ == first[1].rules_differ
     assert first[0].lookahead_leads == first[1].lookahead_leads
     same = first[0].action == first[1].action and (
@@ -289,9 +290,10 @@ def test_rule_comparison_counts_a_leading_lookahead_node(clip, branch_max):
     branch = path_branch_scores(node, kinds, torch.tensor([[-1, -1, -1, 1]]), mask)
     stop = torch.tensor([[-5.0]])
     out = PolicyOutput(torch.cat([stop, node], 1), torch.cat([stop, branch], 1), None)
-    batch = SimpleNamespace(kinds=kinds, mask=mask)
+    batch = SimpleNamespace(kinds=kinds, mask=mask, parent=torch.tensor([[-1, -1, -1, 1]]))
     _, act = agent._action_scores(out, batch, 0)
     rec = StepRecord(np.zeros(3), np.zeros((2, 3)), np.zeros((1, 3)), "", None, 0.0)
     agent._compare_rules(out, batch, 0, act, [rec])
     assert (rec.branches, rec.lookahead_leads, rec.rules_differ) == (2, 1, True)
+    assert rec.lookahead_margins == [3.0]  # candidate 2 has no lookahead node: no margin
     assert int(act.argmax()) == (2 if branch_max else 3)  # node 1 or node 2 (index + 1)

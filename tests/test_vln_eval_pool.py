@@ -353,6 +353,7 @@ def test_rule_comparison_is_summed_over_merged_shards(tmp_path):
             e.update(
                 lookahead_decisions=4, rules_differ=1, lookahead_branches=10, lookahead_leads=2
             )
+            e.update(margin_branches=5, margin_sum=-5.0 * (k + 1), margin_max=-0.5 * (k + 1))
         folder = _run_folder(tmp_path, f"shard{k}", [row])
         rep = json.loads((folder / "results.json").read_text())
         (folder / "results.json").write_text(json.dumps({**rep, "shard": [k, 2]}))
@@ -367,8 +368,12 @@ def test_rule_comparison_is_summed_over_merged_shards(tmp_path):
         "rules_differ": 12,
         "lookahead_branches": 120,
         "lookahead_leads": 24,
+        "margin_branches": 60,
+        "margin_mean": -1.5,
+        "margin_max": -0.5,
     }
     assert "lookahead_rules" not in rows["sv s0"]
     md = (out / "results.md").read_text()
     assert "chose differently at 12 of 48 decisions with lookahead nodes (25.0 %)" in md
     assert "in 24 of 120 branches (20.0 %)" in md
+    assert "mean -1.50, largest -0.50 over the 60 branches with lookahead nodes" in md

@@ -59,6 +59,7 @@ from vln_policy.model import (
     collate_graphs,
     graph_sample_from_map,
     instruction_chunks,
+    path_branch_scores,
     stop_then_branch_log_probs,
 )
 from vln_policy.representations import (
@@ -215,11 +216,13 @@ class StepRecord:
     seconds: float  # wall time of the decision (perception + policy + move), shared in a batch
     # with lookahead nodes on the map (else None): the candidate nodes on the map (branches),
     # how many of them have a path-branch max that is a lookahead node's score (above the
-    # candidate's own), and whether the path-branch max and the candidate-only rule choose
-    # different actions at this decision
+    # candidate's own), whether the path-branch max and the candidate-only rule choose
+    # different actions at this decision, and for each candidate with lookahead nodes its best
+    # lookahead node's score minus its own
     branches: int | None = None
     lookahead_leads: int | None = None
     rules_differ: bool | None = None
+    lookahead_margins: list[float] | None = None
 
 
 @dataclass
@@ -835,6 +838,15 @@ class LookaheadAgent:
         is_cand = (kinds == int(NodeKind.CANDIDATE)) & mask
         node, branch = out.logits[:, 1:].detach(), out.branch_logits[:, 1:].detach()
         leads = (is_cand & (branch > node)).sum(dim=1)
+        # each branch's best lookahead score: the path-branch max of the lookahead nodes alone
+        look_only = path_branch_scores(
+            torch.where(kinds == int(NodeKind.LOOKAHEAD), node, torch.full_like(node, -math.inf)),
+            kinds,
+            batch.parent,
+            mask,
+        )
+        has_branch = is_cand & torch.isfinite(look_only)
+        margins = look_only - node
         _, other = self._action_scores(out, batch, decision, branch_max=not self.config.branch_max)
         differ = act_scores.argmax(dim=1) != other.argmax(dim=1)
         for j, rec in enumerate(records):
@@ -842,6 +854,7 @@ class LookaheadAgent:
                 rec.branches = int(is_cand[j].sum())
                 rec.lookahead_leads = int(leads[j])
                 rec.rules_differ = bool(differ[j])
+                rec.lookahead_margins = margins[j][has_branch[j]].float().tolist()
 
     def _action_scores(
         self, out: Any, batch: Any, decision: int, branch_max: bool | None = None

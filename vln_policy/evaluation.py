@@ -417,6 +417,13 @@ def run_configuration(
                     lookahead_leads=sum(int(st.lookahead_leads or 0) for st in looked),
                     lookahead_branches=sum(int(st.branches or 0) for st in looked),
                 )
+                margins = [m for st in looked for m in st.lookahead_margins or []]
+                if margins:
+                    record.update(
+                        margin_branches=len(margins),
+                        margin_sum=float(sum(margins)),
+                        margin_max=float(max(margins)),
+                    )
             if swapped:
                 record["instruction_from"] = swap.donors[r.episode_id]
             per_episode.append(record)
@@ -445,16 +452,27 @@ def run_configuration(
     return row
 
 
-def lookahead_rule_stats(row: dict[str, Any]) -> dict[str, int] | None:
+def lookahead_rule_stats(row: dict[str, Any]) -> dict[str, Any] | None:
     """The path-branch max against the candidate-only rule over a row's episodes: decisions
     with lookahead nodes on the map, those at which the two rules choose different actions,
-    the candidates' branches there and those whose max is a lookahead node's score. None for
-    a row without such decisions (single-view, pooled rows, reports from before the count)."""
+    the candidates' branches there and those whose max is a lookahead node's score, and over
+    the branches with lookahead nodes the mean and largest margin (best lookahead score minus
+    the candidate's). None for a row without such decisions (single-view, pooled rows,
+    reports from before the count)."""
     eps = [e for e in row.get("episodes", []) if "lookahead_decisions" in e]
     if not eps:
         return None
     keys = ("lookahead_decisions", "rules_differ", "lookahead_branches", "lookahead_leads")
-    return {k: sum(int(e[k]) for e in eps) for k in keys}
+    stats: dict[str, Any] = {k: sum(int(e[k]) for e in eps) for k in keys}
+    with_margins = [e for e in eps if "margin_branches" in e]
+    if with_margins:
+        n = sum(int(e["margin_branches"]) for e in with_margins)
+        stats.update(
+            margin_branches=n,
+            margin_mean=sum(float(e["margin_sum"]) for e in with_margins) / n,
+            margin_max=max(float(e["margin_max"]) for e in with_margins),
+        )
+    return stats
 
 
 def is_skipped(reason: str) -> bool:
@@ -554,6 +572,12 @@ def write_report(out: Path, report: dict[str, Any], source: str, n_bootstrap: in
                 f"branch in {rules['lookahead_leads']} of {b} branches "
                 f"({100 * rules['lookahead_leads'] / max(1, b):.1f} %)"
             )
+            if "margin_branches" in rules:
+                notes.append(
+                    f"best lookahead score minus its candidate's: mean {rules['margin_mean']:+.2f}"
+                    f", largest {rules['margin_max']:+.2f} over the {rules['margin_branches']} "
+                    "branches with lookahead nodes"
+                )
         md += f"\n- {r['name']}: " + "; ".join(notes)
     atomic_write_bytes(out / "results.md", (md + "\n").encode())
     print(table)
