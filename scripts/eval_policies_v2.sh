@@ -14,6 +14,10 @@
 #   TARGET [soft; hard: the hard-target policies <variant>_hard_s<seed>]
 #   CANDIDATE_ONLY [0; 1: candidate scores only, no path-branch max over lookahead nodes]
 #   Rows are labelled "<variant>[ hard][ cand] s<seed>", folders <variant>[_hard][_cand]_s<seed>_<shard>.
+#   The lookahead rows' notes (results.md) also count the decisions at which the path-branch
+#   max and the candidate-only rule would choose differently, and the margin of the best
+#   lookahead node's score over its candidate's: where they never differ, the candidate-only
+#   run takes the same actions.
 # Example:
 #   VARIANTS=single_view SEEDS=0 LIMIT=60 bash scripts/eval_policies_v2.sh   # a quick look
 set -euo pipefail
