@@ -215,14 +215,20 @@ class StepRecord:
     target: np.ndarray | None  # [3] where the agent went (None for stop)
     seconds: float  # wall time of the decision (perception + policy + move), shared in a batch
     # with lookahead nodes on the map (else None): the candidate nodes on the map (branches),
-    # how many of them have a path-branch max that is a lookahead node's score (above the
-    # candidate's own), whether the path-branch max and the candidate-only rule choose
-    # different actions at this decision, and for each candidate with lookahead nodes its best
-    # lookahead node's score minus its own
+    # whether the path-branch max and the candidate-only rule choose different actions at
+    # this decision, and for each candidate with lookahead nodes its best lookahead node's
+    # score minus its own
     branches: int | None = None
-    lookahead_leads: int | None = None
     rules_differ: bool | None = None
     lookahead_margins: list[float] | None = None
+
+    @property
+    def lookahead_leads(self) -> int | None:
+        """How many branches' path-branch max is a lookahead node's score (above the
+        candidate's own): the positive margins. None without lookahead nodes."""
+        if self.lookahead_margins is None:
+            return None
+        return sum(m > 0 for m in self.lookahead_margins)
 
 
 @dataclass
@@ -828,16 +834,15 @@ class LookaheadAgent:
         act_scores: torch.Tensor,
         records: list[StepRecord],
     ) -> None:
-        """Fill each record's ``branches``, ``lookahead_leads`` and ``rules_differ`` (maps with
-        lookahead nodes only): the measurement behind the candidate-only ablation, taken at
+        """Fill each record's ``branches``, ``rules_differ`` and ``lookahead_margins`` (maps
+        with lookahead nodes only): the measurement behind the candidate-only ablation, taken at
         every evaluated decision whichever rule acts."""
         kinds, mask = batch.kinds.long(), batch.mask.bool()
         has_look = ((kinds == int(NodeKind.LOOKAHEAD)) & mask).any(dim=1)
         if not bool(has_look.any()):
             return
         is_cand = (kinds == int(NodeKind.CANDIDATE)) & mask
-        node, branch = out.logits[:, 1:].detach(), out.branch_logits[:, 1:].detach()
-        leads = (is_cand & (branch > node)).sum(dim=1)
+        node = out.logits[:, 1:].detach()
         # each branch's best lookahead score: the path-branch max of the lookahead nodes alone
         look_only = path_branch_scores(
             torch.where(kinds == int(NodeKind.LOOKAHEAD), node, torch.full_like(node, -math.inf)),
@@ -852,7 +857,6 @@ class LookaheadAgent:
         for j, rec in enumerate(records):
             if bool(has_look[j]):
                 rec.branches = int(is_cand[j].sum())
-                rec.lookahead_leads = int(leads[j])
                 rec.rules_differ = bool(differ[j])
                 rec.lookahead_margins = margins[j][has_branch[j]].float().tolist()
 
