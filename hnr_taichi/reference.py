@@ -160,3 +160,29 @@ def radius_knn_batched(
         nb = radius_knn(points[b, :n_p], queries[b, :m], k, radius)
         idx[b, :m], dist[b, :m], counts[b, :m] = nb.idx, nb.dist, nb.counts
     return Neighbors(idx, dist, counts)
+
+
+def gather_relative(
+    points: torch.Tensor,
+    values: torch.Tensor,
+    idx: torch.Tensor,
+    queries: torch.Tensor,
+    headings: torch.Tensor,
+    scale: float = 1.0,
+) -> torch.Tensor:
+    """Twin of :func:`hnr_taichi.ops.gather.gather_relative`: ``[n_queries, k, c + 4]``,
+    differentiable w.r.t. points, values, queries and headings."""
+    n, k = idx.shape
+    c = values.shape[1]
+    if points.shape[0] == 0:
+        return points.new_zeros((n, k, c + 4))
+    valid = (idx >= 0).to(points.dtype)[..., None]
+    j = idx.clamp(min=0)
+    d = points[j] - queries[:, None, :]  # [n, k, 3]
+    co = torch.cos(headings)[:, None]
+    si = torch.sin(headings)[:, None]
+    x = (d[..., 0] * co + d[..., 1] * si) * scale
+    y = (d[..., 1] * co - d[..., 0] * si) * scale
+    z = d[..., 2] * scale
+    geometry = torch.stack([x, y, z, torch.ones_like(x)], dim=-1)
+    return torch.cat([values[j], geometry], dim=-1) * valid

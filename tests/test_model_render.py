@@ -168,6 +168,59 @@ def test_fused_path_equals_explicit_path(model, cloud):
     torch.testing.assert_close(a.views, b.views, atol=1e-5, rtol=1e-4)
 
 
+def test_fused_path_equals_explicit_path_forward_and_backward_in_float64(cloud):
+    """The fused path composites MLP_feature's last hidden layer and applies the latent's
+    output rows once per ray; the explicit path composites every sample's latent. Same values
+    and the same gradients for every parameter and the cloud features."""
+    torch.manual_seed(0)
+    model = HNR(small_cfg()).double().train()
+    c64 = cloud.to(dtype=torch.float64)
+    feats = c64.features.clone().requires_grad_(True)
+    c64 = FeatureCloud(feats, c64.positions, c64.yaw, c64.size)
+    poses = _poses(2, dtype=torch.float64)
+    g = torch.Generator().manual_seed(5)
+    results = []
+    for fused in (True, False):
+        out = model.render(c64, poses, fused=fused)
+        w_r = torch.randn(out.rendered.shape, generator=g, dtype=torch.float64)
+        w_v = torch.randn(out.views.shape, generator=g, dtype=torch.float64)
+        loss = (out.rendered * w_r).sum() + (out.views * w_v).sum() + out.depth.sum()
+        params = [p for p in model.parameters() if p.requires_grad]
+        grads = torch.autograd.grad(loss, [*params, feats], allow_unused=True)
+        results.append((out, grads))
+        g = torch.Generator().manual_seed(5)  # the same loss weights for both paths
+    (a, ga), (b, gb) = results
+    assert a.n_samples == b.n_samples > 0
+    torch.testing.assert_close(a.rendered, b.rendered, atol=1e-12, rtol=1e-10)
+    torch.testing.assert_close(a.views, b.views, atol=1e-12, rtol=1e-10)
+    torch.testing.assert_close(a.opacity, b.opacity, atol=1e-12, rtol=1e-10)
+    for x, y in zip(ga, gb, strict=True):
+        if x is None or y is None:
+            assert x is None and y is None
+        else:
+            torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-8)
+    assert any(x is not None and bool(x.abs().sum() > 0) for x in ga)
+
+
+def test_latent_of_a_weighted_sum_of_hiddens_is_the_weighted_sum_of_latents():
+    torch.manual_seed(0)
+    mlp = HNR(small_cfg()).double().feature_mlp
+    pre = torch.randn(30, mlp.input.out_features, dtype=torch.float64)
+    ray = torch.arange(30) // 7  # 5 rays, the last one of 2 samples
+    w = torch.rand(30, dtype=torch.float64)
+    latent, sigma = mlp.head(pre)
+    hidden, sigma_h = mlp.hidden_head(pre)
+    torch.testing.assert_close(sigma_h, sigma, atol=1e-12, rtol=1e-12)
+    want = torch.zeros(5, latent.shape[1], dtype=torch.float64).index_add_(
+        0, ray, w[:, None] * latent
+    )
+    h_sum = torch.zeros(5, hidden.shape[1], dtype=torch.float64).index_add_(
+        0, ray, w[:, None] * hidden
+    )
+    w_sum = torch.zeros(5, dtype=torch.float64).index_add_(0, ray, w)
+    torch.testing.assert_close(mlp.latent_of(h_sum, w_sum), want, atol=1e-12, rtol=1e-10)
+
+
 def test_max_samples_per_ray_caps_the_samples(model, cloud):
     with torch.no_grad():
         full = model.render(cloud, _poses(2))
@@ -239,8 +292,9 @@ def test_early_termination_matches_exact_up_to_dropped_transmittance(cloud, thre
         lambda _m, _i, out: latents.append(out[:, : model.cfg.feature_dim].abs().max())
     )
     with torch.no_grad():
-        exact = model.render(cloud, poses)
+        model.render(cloud, poses, fused=False)  # every sample's latent r_n, for the bound
         hook.remove()
+        exact = model.render(cloud, poses)
         ert = model.render(cloud, poses, early_termination=threshold, termination_round=per_round)
     r_max = float(torch.stack(latents).max())
     assert 0 < ert.n_samples < exact.n_samples  # some rays were dropped early

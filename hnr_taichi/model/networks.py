@@ -53,6 +53,25 @@ class FeatureMLP(nn.Module):
         out = self.output(self.hidden(x))
         return out[:, : self.feature_dim], F.relu(out[:, self.feature_dim])
 
+    def hidden_head(self, pre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`head` without the latent's output rows: ``pre [n_samples, width]`` ->
+        ``hidden [n_samples, width]`` (the last hidden layer's output) and ``sigma
+        [n_samples]``. The latent is affine in ``hidden``, so a weighted sum of latents is
+        :meth:`latent_of` the same weighted sum of hiddens (``width`` channels, not ``D``)."""
+        h = self.hidden(F.relu(self.input_norm(pre)))
+        d = self.feature_dim
+        sigma = F.linear(h, self.output.weight[d : d + 1], self.output.bias[d : d + 1])
+        return h, F.relu(sigma[:, 0])
+
+    def latent_of(self, hidden_sum: torch.Tensor, weight_sum: torch.Tensor) -> torch.Tensor:
+        """``sum_n w_n r_n`` ``[n, D]`` from ``hidden_sum = sum_n w_n h_n`` ``[n, width]`` and
+        ``weight_sum = sum_n w_n`` ``[n]`` (the latent ``r_n = W h_n + b`` is affine in
+        :meth:`hidden_head`'s ``h_n``)."""
+        d = self.feature_dim
+        bias = self.output.bias[:d].to(hidden_sum.dtype)
+        out = F.linear(hidden_sum, self.output.weight[:d].to(hidden_sum.dtype))
+        return out + weight_sum.to(hidden_sum.dtype)[:, None] * bias
+
 
 class RGBDMLP(nn.Module):
     """MLP_rgbd: colour ``c_n [3]`` and density ``sigma_hat_n`` of a ray sample.

@@ -20,6 +20,7 @@ from ..ops import (
     RaySamples,
     build_hash_grid,
     composite,
+    gather_relative,
     radius_knn,
     sample_rays,
 )
@@ -339,10 +340,14 @@ def _feature_values(
     bf16: bool,
     timer: StageTimer | None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """MLP_feature over ``samples`` in chunks: ``latent [n_samples, D]``, ``sigma [n_samples]``.
+    """MLP_feature over ``samples`` in chunks: ``values``, ``sigma [n_samples]``.
 
     ``headings [n_samples]`` and ``idx [n_samples, K]`` belong to the samples; ``tables`` are
-    the fused tables of the cloud (None = the explicit encoder path).
+    the fused tables of the cloud (None = the explicit encoder path). The values are the
+    latents ``[n_samples, D]`` on the explicit path and, on the fused path, the last hidden
+    layer ``[n_samples, width]``: the latent is affine in it, so the rays composite the
+    hidden layer and :func:`_latents` applies the output rows once per ray (exact, and ``D /
+    width`` times less work and memory for the output layer and the compositing).
     """
     device = cloud.positions.device
     latents, sigmas = [], []
@@ -350,12 +355,30 @@ def _feature_values(
         pos, head, nb_idx = samples.positions[lo:hi], headings[lo:hi], idx[lo:hi]
         pre = _first_layer(cloud, encoder, mlp.input, tables, pos, head, nb_idx, bf16, timer)
         with stage(timer, "mlp"), _autocast(device, bf16):
-            r, s = mlp.head(pre)
+            r, s = mlp.head(pre) if tables is None else mlp.hidden_head(pre)
         latents.append(r)
         sigmas.append(s)
     latent = latents[0] if len(latents) == 1 else torch.cat(latents)
     sigma = sigmas[0] if len(sigmas) == 1 else torch.cat(sigmas)
     return latent, sigma
+
+
+def _latents(
+    mlp: FeatureMLP,
+    values: torch.Tensor,
+    opacity: torch.Tensor,
+    folded: bool,
+    bf16: bool,
+    timer: StageTimer | None,
+) -> torch.Tensor:
+    """The rays' latents ``[n_rays, D]`` from the composited values of :func:`_feature_values`
+    and the rays' opacity (their weights' sum): the values as they are, or (``folded``: the
+    fused path's hidden layer) through the output rows."""
+    if not folded:
+        return values
+    with stage(timer, "mlp"), _autocast(values.device, bf16):
+        latents = mlp.latent_of(values, opacity)
+    return latents.to(values.dtype)
 
 
 def check_early_termination(early_termination: object, termination_round: object) -> None:
@@ -479,7 +502,8 @@ def render_feature_rays(
         cloud, samples, headings, nb.idx, encoder, mlp, cfg, tables, bf16, timer
     )
     out = _composite(sigma, latent, samples, timer, dtype)
-    return RayRender(out.values, out.depth, out.opacity, samples.t.shape[0])
+    values = _latents(mlp, out.values, out.opacity, tables is not None, bf16, timer)
+    return RayRender(values, out.depth, out.opacity, samples.t.shape[0])
 
 
 def _render_in_rounds(
@@ -511,7 +535,8 @@ def _render_in_rounds(
         counts = torch.bincount(ri, minlength=n_rays)
         starts = torch.cumsum(counts, 0) - counts
         rank = torch.arange(n, device=device) - starts[ri]
-    values = torch.zeros(n_rays, cfg.feature_dim, dtype=dtype, device=device)
+    channels = cfg.feature_dim if tables is None else mlp.output.in_features
+    values = torch.zeros(n_rays, channels, dtype=dtype, device=device)
     depth = torch.zeros(n_rays, dtype=dtype, device=device)
     opacity = torch.zeros(n_rays, dtype=dtype, device=device)
     optical = torch.zeros(n_rays, dtype=dtype, device=device)  # sum sigma delta so far
@@ -551,6 +576,7 @@ def _render_in_rounds(
             optical.index_add_(0, part.ray_indices, sigma * part.delta)
             live &= torch.exp(-optical) >= threshold
         evaluated += int(sel.numel())
+    values = _latents(mlp, values, opacity, tables is not None, bf16, timer)
     return RayRender(values, depth, opacity, evaluated)
 
 
@@ -560,13 +586,11 @@ def _rgb_inputs(
     headings: torch.Tensor,
     cfg: HNRConfig,
 ) -> torch.Tensor:
-    """``[n, n_rgb, 7]``: colour, rotated relative position / radius, valid flag."""
+    """``[n, n_rgb, 7]``: colour, rotated relative position / radius, valid flag (zeros for a
+    missing point), in one pass (:func:`gather_relative`)."""
     nb = radius_knn(rgb.grid, positions, cfg.rgb_neighbors, cfg.rgb_radius)
-    colours, valid = gather_neighbors(rgb.colours, nb.idx)
-    nb_pos, _ = gather_neighbors(rgb.positions, nb.idx)
-    rel = relative_encoding(positions, headings, nb_pos) / cfg.rgb_radius
-    rel = rel * valid[..., None].to(rel.dtype)
-    return torch.cat([colours, rel, valid[..., None].to(rel.dtype)], dim=-1)
+    scale = 1.0 / cfg.rgb_radius
+    return gather_relative(rgb.positions, rgb.colours, nb.idx, positions, headings, scale)
 
 
 def render_rgbd_rays(

@@ -1,6 +1,7 @@
 """Public ops: torch tensors in, torch tensors out; no Taichi types cross this boundary."""
 
 from .compositing import Composite, composite
+from .gather import gather_relative
 from .neighbors import (
     HashGrid,
     Neighbors,
@@ -21,6 +22,7 @@ __all__ = [
     "build_batched_grid",
     "build_hash_grid",
     "composite",
+    "gather_relative",
     "radius_knn",
     "radius_knn_batched",
     "sample_rays",
