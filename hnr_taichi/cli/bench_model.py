@@ -138,13 +138,14 @@ def matmul_roofline(
     return out
 
 
-def mlp_flops(cfg, n_samples: int, n_points: int) -> float:
+def mlp_flops(cfg, n_samples: int, n_points: int, n_rays: int) -> float:
     """FLOPs (2 x multiply-adds) of MLP_feature for one render: per kept sample the fused
-    input layer's ``K * 9 x width`` product and the hidden and output layers; once per call
-    the table ``W_k g`` of every cloud point (``n_points x D x K * width``)."""
+    input layer's ``K * 9 x width`` product, the hidden layers and the density row; per ray
+    the latent's output rows (``width x D``: the rays composite the last hidden layer); once
+    per call the table ``W_k g`` of every cloud point (``n_points x D x K * width``)."""
     w, d, k = cfg.mlp_width, cfg.feature_dim, cfg.k_neighbors
-    per_sample = k * 9 * w + cfg.mlp_layers * w * w + w * (d + 1)
-    return 2.0 * (per_sample * n_samples + n_points * d * k * w)
+    per_sample = k * 9 * w + cfg.mlp_layers * w * w + w
+    return 2.0 * (per_sample * n_samples + w * d * n_rays + n_points * d * k * w)
 
 
 def render_kwargs(variant: str, ert_threshold: float, ert_round: int) -> dict[str, Any]:
@@ -658,7 +659,7 @@ def _render_row(
     n_views = work.n_views
     breakdown = {k: 1e3 * v / n_views for k, v in stages.items()}
     mlp_s = stages.get("mlp", 0.0)
-    flops = mlp_flops(model.cfg, out.n_samples, len(work.cloud))
+    flops = mlp_flops(model.cfg, out.n_samples, len(work.cloud), n_views * model.cfg.n_regions)
     gflops = flops / mlp_s / 1e9 if mlp_s > 0 else float("nan")
     total_stage = sum(breakdown.values())
     heavy = breakdown.get("mlp", 0.0) + breakdown.get("view_encoder", 0.0)

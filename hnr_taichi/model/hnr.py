@@ -269,7 +269,9 @@ class HNR(nn.Module):
             poses: ``[n_views, 4, 4]`` camera-to-world of the future views (OpenCV axes).
             grid: a prebuilt hash grid of the cloud (else built here).
             max_samples_per_ray: override of ``cfg.max_samples_per_ray``.
-            fused: the exact fused input layer (default) or the explicit path (reference).
+            fused: the exact fast path (default: the fused input layer, and the rays
+                composite MLP_feature's last hidden layer before its latent rows) or the
+                explicit path (every sample's latent composited; the reference).
             early_termination: None (default) = every kept sample through MLP_feature. A
                 transmittance threshold in (0, 1), e.g. 1e-3 = early ray termination, for
                 inference only: each ray's kept samples are evaluated front to back,

@@ -446,7 +446,9 @@ def render_feature_rays(
             the cloud's dtype.
         max_per_ray: cap on kept samples per ray (None = all; the authors' code uses 8).
         fused: evaluate the encoder and the MLP's input layer through
-            :mod:`hnr_taichi.model.fused` (exact, much cheaper); False = the explicit path.
+            :mod:`hnr_taichi.model.fused` and composite the MLP's last hidden layer, applying
+            the latent's output rows once per ray (both exact, much cheaper); False = the
+            explicit path.
         early_termination: None = every kept sample goes through the MLP. A threshold in
             (0, 1) = early ray termination (inference only): the kept samples of each ray are
             evaluated front to back, ``termination_round`` per ray per round (neighbours, MLP,
