@@ -7,7 +7,9 @@ exactly as the agent does (``vln_policy.agent.lift_observation``); then, timed, 
 does per decision for ``--candidates`` candidates: the cloud's grid (``prepare``), the 12
 predicted views of every candidate (feature branch: rays, sampling, neighbours, MLP_feature,
 compositing, view encoder), the panorama encoder, their depth from the RGB-D branch at
-``--depth-resolution`` per view (stages prefixed ``rgbd/``), the bilinear upsampling to 64 x 64
+``--depth-resolution`` per view (stages prefixed ``rgbd/``: ``rgbd/knn`` is the feature cloud's
+neighbour search of every sample, ``rgbd/rgb_neighbors`` the RGB points' search of the kept
+samples and their inputs to MLP_rgbd), the bilinear upsampling to 64 x 64
 and the waypoint predictor on it (the lookahead nodes).
 
 One row per (sample selection, dtype): ``--caps none`` is the exact render; ``--caps C`` keeps

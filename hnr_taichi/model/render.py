@@ -627,7 +627,7 @@ def render_rgbd_rays(
     for lo, hi in _chunks(n, cfg.mlp_chunk):
         pos, head, idx = samples.positions[lo:hi], headings[lo:hi], nb.idx[lo:hi]
         pre = _first_layer(cloud, encoder, mlp.feature_input, tables, pos, head, idx, bf16, timer)
-        with stage(timer, "knn"):
+        with stage(timer, "rgb_neighbors"):
             rgb_in = _rgb_inputs(rgb, pos, head, cfg)
         with stage(timer, "mlp"), _autocast(device, bf16):
             c, s = mlp.head(pre, rgb_in)
