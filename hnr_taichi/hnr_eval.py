@@ -61,6 +61,9 @@ class EvalConfig:
     min_move: float = 1.0  # shortest step of the observation walk, metres
     max_move: float = 3.0  # longest step of the observation walk, metres
     seed: int = 0  # seed of starts, walks, candidates and headings
+    # a future view's grid cell counts as observed when its true surface point lies within
+    # this distance of an observed feature (the coverage split of the view cosine)
+    coverage_radius: float = 0.5
     out: str = "runs/hnr_eval"  # output folder (eval.json, eval.png, config)
     threads: int = 0  # torch threads (0: leave torch's default)
 
@@ -86,6 +89,10 @@ class EvalConfig:
             checks.integer("k_values", k, minimum=1, maximum=64, wrong_type=ValueError)
         for item in self.k_checkpoints:
             _parse_k_checkpoint(item)
+        radius = checks.number(
+            "coverage_radius", self.coverage_radius, above=0.0, wrong_type=ValueError
+        )
+        object.__setattr__(self, "coverage_radius", radius)
         if not 0 < self.min_move < self.max_move:
             raise ValueError(
                 f"max_move: expected 0 < min_move < max_move, got {self.min_move}, {self.max_move}"
@@ -174,6 +181,48 @@ def _cos(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return F.cosine_similarity(a.float(), b.float(), dim=-1, eps=1e-8)
 
 
+COVERAGE_GROUPS = ("low", "mid", "high")
+#: observed fraction of a future view's cells: [lo, hi) per group (high includes 1)
+COVERAGE_EDGES = {"low": (0.0, 1 / 3), "mid": (1 / 3, 2 / 3), "high": (2 / 3, 1.0)}
+
+
+def coverage_group(fraction: float) -> str:
+    """``"low"`` (< 1/3), ``"mid"`` (< 2/3) or ``"high"`` for an observed fraction in [0, 1]."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"fraction: expected a value in [0, 1], got {fraction}")
+    return "low" if fraction < 1 / 3 else "mid" if fraction < 2 / 3 else "high"
+
+
+def observed_fraction(
+    cloud: Any, depth: torch.Tensor, poses: torch.Tensor, grid: tuple[int, int], radius: float
+) -> torch.Tensor:
+    """Per future view ``[n]``: the fraction of its ``grid`` cells with a true surface (depth >
+    0) whose surface point (the cell's median depth, lifted as the cloud's features are) lies
+    within ``radius`` of a feature of ``cloud``; 0 for a view with no surface in range.
+
+    ``depth [n, H, W]`` is the views' true z-depth, ``poses [n, 4, 4]`` their camera-to-world.
+    How much of a future view the observations reach: what HNR can render from them rather
+    than infer from its prior.
+    """
+    from hnr_taichi.feature_cloud import lift_features
+    from hnr_taichi.ops import build_hash_grid, radius_knn
+
+    n = depth.shape[0]
+    gh, gw = grid
+    small = depth.float()
+    if tuple(small.shape[1:]) != (gh, gw):
+        small = geometry.downsize_depth(small, gh, gw)
+    dummy = torch.zeros(n, gh, gw, 1)
+    cells = lift_features(dummy, small, poses.float(), keep_invalid=True)
+    valid = (small > 0).reshape(n, gh * gw)
+    if len(cloud) == 0:
+        return torch.zeros(n)
+    pts = cloud.positions.detach().float().contiguous()
+    nb = radius_knn(build_hash_grid(pts, radius), cells.positions.float(), 1, radius)
+    near = (nb.counts > 0).reshape(n, gh * gw) & valid
+    return near.sum(1).float() / valid.sum(1).clamp(min=1).float()
+
+
 class _Acc:
     """Per-bin lists of cosine similarities for several methods."""
 
@@ -254,6 +303,8 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
     gh, gw = encoder.grid_size
     boxes_all = grid_cell_boxes(res, res, gh, gw)
     view_acc, region_acc = _Acc(), _Acc()
+    # coverage: each future view's observed fraction, and the view cosines split by it
+    cover_acc, cover_view_acc = _Acc(), _Acc()
     n_views_total = 0
     t0 = time.monotonic()
     for h in range(cfg.n_houses):
@@ -318,7 +369,14 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
             with torch.no_grad():
                 prepared = {name: m.prepare(cloud) for name, m in variants.items()}
                 preds = {name: m.render(prepared[name], fposes) for name, m in variants.items()}
+            observed = observed_fraction(
+                cloud, torch.from_numpy(real.depth), fposes, (gh, gw), cfg.coverage_radius
+            )
             for i, b in enumerate(bins):
+                cover_acc.add("observed_fraction", b, observed[i : i + 1])
+                group = coverage_group(float(observed[i]))
+                cover_view_acc.add(f"hnr {group}", b, _cos(preds["hnr"].views[i], target[i]))
+                cover_view_acc.add(f"nearest_view {group}", b, _cos(all_emb[nearest[i]], target[i]))
                 view_acc.add("nearest_view", b, _cos(all_emb[nearest[i]], target[i]))
                 region_acc.add("nearest_view", b, _cos(near_crops[i], crops[i]))
                 if mean_view is not None:
@@ -333,6 +391,15 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
         logger.info("house %d done: %d future views so far", cfg.eval_seed + h, n_views_total)
     view = view_acc.summary()
     region = region_acc.summary()
+    fraction = cover_acc.summary()
+    by_group = cover_view_acc.summary()
+    by_group.pop("count", None)
+    for group in COVERAGE_GROUPS:  # every group listed, empty ones as None
+        for method in ("hnr", "nearest_view"):
+            for key in (f"{method} {group}", f"{method} {group}_std"):
+                by_group.setdefault(key, [None] * len(BIN_NAMES))
+        lists = cover_view_acc.values.get(f"hnr {group}", [[] for _ in BIN_NAMES])
+        by_group[f"count {group}"] = [len(v) for v in lists]
     k_table = {
         str(k): (view.get("hnr" if m is model else f"k{k}") if m is not None else None)
         for k, m in k_models.items()
@@ -356,6 +423,12 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
             "k_view": k_table,
             "k_region": k_region,
             "model_k": model.cfg.k_neighbors,
+        },
+        "coverage": {
+            "radius_m": cfg.coverage_radius,
+            "groups": {g: list(COVERAGE_EDGES[g]) for g in COVERAGE_GROUPS},
+            "observed_fraction": fraction.get("observed_fraction"),
+            "view": by_group,
         },
         "n_future_views": n_views_total,
         "checkpoint": str(cfg.checkpoint),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
@@ -64,6 +65,12 @@ def test_eval_writes_json_and_png_with_all_bins(tmp_path):
     assert k_view["6"] is None and k_view["4"] == saved["view"]["hnr"]
     assert len(k_view["1"]) == 6
     assert saved["ablations"]["no_pos_embedding"]["view"] == saved["view"]["no_pos_embedding"]
+    coverage = saved["coverage"]
+    assert coverage["radius_m"] == 0.5 and set(coverage["groups"]) == {"low", "mid", "high"}
+    fractions = [v for v in coverage["observed_fraction"] if v is not None]
+    assert fractions and all(0.0 <= v <= 1.0 for v in fractions)
+    per_bin = [sum(coverage["view"][f"count {g}"][b] for g in coverage["groups"]) for b in range(6)]
+    assert per_bin == saved["view"]["count"]  # every future view in exactly one group
     with Image.open(out / "eval.png") as img:  # matplotlib: view, region and K panels
         assert img.format == "PNG" and img.size[0] > 1200 and img.size[1] > 400
 
@@ -81,6 +88,39 @@ def test_eval_config_errors_name_the_field():
         EvalConfig(k_checkpoints=("six",))
     with pytest.raises(ValueError, match="per_bin"):
         EvalConfig(per_bin=0)
+    with pytest.raises(ValueError, match="coverage_radius"):
+        EvalConfig(coverage_radius=0.0)
+
+
+def test_observed_fraction_counts_the_cells_whose_surface_was_observed():
+    from hnr_taichi import geometry
+    from hnr_taichi.feature_cloud import FeatureCloud, lift_features
+    from hnr_taichi.hnr_eval import coverage_group, observed_fraction
+
+    poses = geometry.camera_to_world(
+        torch.tensor([[0.0, 0.0, 1.2], [0.0, 0.0, 1.2]], dtype=torch.float64),
+        torch.tensor([0.0, math.pi]),
+    ).float()
+    depth = torch.full((2, 14, 14), 3.0)
+    depth[1, :, 7:] = 0.0  # the second view: half of its cells see nothing
+    # a cloud at the first view's surface points: all of its cells, none of the second's
+    surface = lift_features(torch.zeros(1, 7, 7, D), depth[:1, ::2, ::2], poses[:1])
+    cloud = FeatureCloud(surface.features, surface.positions, surface.yaw, surface.size)
+    frac = observed_fraction(cloud, depth, poses, (7, 7), 0.5)
+    assert frac.tolist() == [1.0, 0.0]
+    # the second view's left half moved into the cloud: every cell with a surface observed
+    left = lift_features(torch.zeros(1, 7, 7, D), depth[1:, ::2, ::2], poses[1:])
+    both = FeatureCloud(
+        torch.cat([cloud.features, left.features]),
+        torch.cat([cloud.positions, left.positions]),
+        torch.cat([cloud.yaw, left.yaw]),
+        torch.cat([cloud.size, left.size]),
+    )
+    assert observed_fraction(both, depth, poses, (7, 7), 0.5).tolist() == [1.0, 1.0]
+    assert observed_fraction(FeatureCloud.empty(D), depth, poses, (7, 7), 0.5).tolist() == [0, 0]
+    assert [coverage_group(f) for f in (0.0, 0.34, 0.9, 1.0)] == ["low", "mid", "high", "high"]
+    with pytest.raises(ValueError, match="fraction"):
+        coverage_group(1.5)
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])

@@ -57,6 +57,17 @@ def _table(result: dict[str, Any]) -> str:
         cells = "  ".join("   n/a" if v is None else f"{v:6.3f}" for v in (series or []))
         lines.append(f"view:K={k:<10} {cells or 'n/a (needs a model trained with this K)'}")
     lines.append("count        " + "  ".join(f"{c:6d}" for c in result["view"]["count"]))
+    coverage = result.get("coverage")
+    if coverage:
+
+        def fmt(series: list) -> str:
+            return "  ".join("   n/a" if v is None else f"{v:6.3f}" for v in series)
+
+        lines.append(f"observed     {fmt(coverage['observed_fraction'])}")
+        for group in coverage["groups"]:
+            lines.append(f"view:hnr {group:<4}  {fmt(coverage['view'][f'hnr {group}'])}")
+            counts = coverage["view"][f"count {group}"]
+            lines.append(f"  count {group:<4}  " + "  ".join(f"{c:6d}" for c in counts))
     return "\n".join(lines)
 
 
