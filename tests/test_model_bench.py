@@ -23,6 +23,20 @@ def test_bench_model_writes_json_rows(tmp_path, capsys):
     assert not [r for r in rows if r["op"] == "knn_view"]
     assert rows[0]["op"] == "matmul_2048" and rows[0]["gflops"]["fp32"] > 0
     assert "ms/view" in capsys.readouterr().out
+    assert not [r for r in rows if r["op"] == "train_step"]  # only with --train-step
+
+
+def test_bench_model_training_step_row(tmp_path, capsys):
+    out, md = tmp_path / "rows.json", tmp_path / "bench.md"
+    argv = [*TINY, "--variants", "exact", "--no-knn-peers", "--train-step"]
+    assert bench_model.main([*argv, "--out", str(out), "--markdown", str(md)]) == 0
+    rows = json.loads(out.read_text())
+    (train,) = [r for r in rows if r["op"] == "train_step"]
+    (exact,) = [r for r in rows if r["op"] == "render_view"]
+    assert train["config"] == "small" and train["ms_per_view"] > 0
+    assert train["samples_per_ray"] == pytest.approx(exact["samples_per_ray"])
+    assert "forward + backward" in capsys.readouterr().out
+    assert "| small |" in md.read_text().split("Training steps")[1]
 
 
 def test_bench_model_neighbor_search_ert_and_markdown(tmp_path, capsys):

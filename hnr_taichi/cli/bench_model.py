@@ -190,6 +190,40 @@ def bench_one(
     return out, _stats(times), {k: v / repeats for k, v in timer.seconds.items()}
 
 
+def bench_train_step(
+    model, prepared, poses: torch.Tensor, repeats: int, device: torch.device
+) -> dict[str, Any]:
+    """Time ``repeats`` training steps of the render (after one warm-up): ``model.render`` in
+    train mode with grad, a loss on its views and regions (a fixed random direction each, and
+    the mean depth), and the backward pass to every parameter. Returns the timing statistics
+    and the kept samples."""
+    model.train()
+    g = torch.Generator().manual_seed(0)
+    try:
+
+        def step() -> int:
+            model.zero_grad(set_to_none=True)
+            out = model.render(prepared, poses)
+            w_v = torch.randn(out.views.shape, generator=g).to(out.views)
+            w_r = torch.randn(out.regions.shape, generator=g).to(out.regions)
+            loss = (out.views * w_v).mean() + (out.regions * w_r).mean() + out.depth.mean()
+            loss.backward()
+            return out.n_samples
+
+        n_samples = step()  # warm-up
+        times = []
+        for _ in range(repeats):
+            _sync(device)
+            t0 = time.perf_counter()
+            step()
+            _sync(device)
+            times.append(time.perf_counter() - t0)
+    finally:
+        model.zero_grad(set_to_none=True)
+        model.eval()
+    return {**_stats(times), "n_samples": n_samples}
+
+
 def bench_neighbor_search(
     model,
     prepared,
@@ -381,6 +415,7 @@ def markdown_report(rows: list[dict[str, Any]], command: str, machine_note: str 
     config, then the roofline line."""
     renders = [r for r in rows if r.get("op") == "render_view"]
     knn = [r for r in rows if r.get("op") == "knn_view"]
+    train = [r for r in rows if r.get("op") == "train_step"]
     roof = next((r for r in rows if r.get("op") == "matmul_2048"), None)
     first = renders[0] if renders else {}
     v = first.get("versions", roof["versions"] if roof else {})
@@ -411,6 +446,20 @@ def markdown_report(rows: list[dict[str, Any]], command: str, machine_note: str 
             f"{_fmt(_cos_min(r, 'cos_to_fp32'), '.5f')} | "
             f"{_fmt(_cos_min(r, 'cos_to_exact'), '.5f')} |"
         )
+    if train:
+        lines += [
+            "",
+            "Training steps (`--train-step`): the exact fp32 render in train mode, a loss on its "
+            "views, regions and depth, and the backward pass to every parameter:",
+            "",
+            "| config | ms/view (forward + backward) | iqr | samples/ray |",
+            "|---|---:|---:|---:|",
+        ]
+        for r in train:
+            lines.append(
+                f"| {r['config']} | {r['ms_per_view']:.2f} | {r['iqr_ms_per_view']:.2f} | "
+                f"{r['samples_per_ray']:.1f} |"
+            )
     ert = [r for r in renders if r["variant"] == "ert"]
     if ert:
         r = ert[0]
@@ -489,6 +538,8 @@ class ModelBench(ReportOptions):
     ert_threshold: float = 1e-3  # ert: drop a ray once its transmittance is below this
     ert_round: int = 16  # ert: samples per ray per round
     knn_peers: bool = True  # the neighbour-search rows (radius_knn vs scipy and sklearn)
+    # also a training step per config: forward and backward of the exact fp32 render
+    train_step: bool = False
     device: str = "cpu"  # torch device: cpu or cuda
     seed: int = 0  # seed of the cloud, the candidates and the random weights
     quick: bool = False  # the small config only, 1 repeat
@@ -763,6 +814,30 @@ def _bench_config(
             rows.append(row)
             atomic_write_json(cfg.out, rows, indent=1)
             _print_render_row(row)
+    if cfg.train_step and exact is not None:
+        model, prepared = exact
+        model.set_precision("fp32")
+        st = bench_train_step(model, prepared, work.poses, cfg.timed_repeats, work.device)
+        n_views = work.n_views
+        row = {
+            "op": "train_step",
+            "config": cname,
+            "dtype": "fp32",
+            "ms_per_view": st["median_ms"] / n_views,
+            "iqr_ms_per_view": st["iqr_ms"] / n_views,
+            "min_ms_per_view": st["min_ms"] / n_views,
+            "repeats": st["repeats"],
+            "samples_per_ray": st["n_samples"] / (n_views * model.cfg.n_regions),
+            "versions": versions,
+        }
+        rows.append(row)
+        atomic_write_json(cfg.out, rows, indent=1)
+        print(
+            f"{cname:<6} fp32  train  {row['ms_per_view']:8.2f} {row['iqr_ms_per_view']:6.2f} "
+            f"{row['min_ms_per_view']:7.2f} {row['samples_per_ray']:8.1f}  forward + backward"
+        )
+    elif cfg.train_step:
+        print(f"training-step row of {cname} skipped: it needs the exact variant")
     if not cfg.knn_peers:
         return
     if exact is None:
