@@ -187,10 +187,11 @@ COVERAGE_EDGES = {"low": (0.0, 1 / 3), "mid": (1 / 3, 2 / 3), "high": (2 / 3, 1.
 
 
 def coverage_group(fraction: float) -> str:
-    """``"low"`` (< 1/3), ``"mid"`` (< 2/3) or ``"high"`` for an observed fraction in [0, 1]."""
+    """The group of :data:`COVERAGE_EDGES` an observed fraction in [0, 1] falls in (``"low"``
+    < 1/3, ``"mid"`` < 2/3, else ``"high"``)."""
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction: expected a value in [0, 1], got {fraction}")
-    return "low" if fraction < 1 / 3 else "mid" if fraction < 2 / 3 else "high"
+    return next((g for g in COVERAGE_GROUPS if fraction < COVERAGE_EDGES[g][1]), "high")
 
 
 def observed_fraction(
