@@ -2,8 +2,10 @@
 
 The protocol: an episode starts at a random viewpoint of a training house and moves at random
 to navigable candidates, at most ``max_episode_steps`` steps. At every step the agent's 12-view
-panorama is CLIP-encoded (grid features) and lifted into the feature cloud; up to
-``n_candidates`` unvisited candidates get a future view at a random heading, HNR renders it,
+panorama is CLIP-encoded (grid features) and lifted into the feature cloud; ``n_candidates``
+future views at random headings (``future_views``: at unvisited candidates, the paper's
+protocol, or at reachable points up to ``future_max_distance`` away, walls between allowed,
+as hnr-eval places them) are rendered by HNR,
 and ``n_regions`` random regions are supervised by CLIP embeddings of crops of the real future
 view, plus the whole-view embedding (L_view) and, through the RGB-D branch, colour and depth
 (L_rgbd).
@@ -13,6 +15,9 @@ apart); candidates of a viewpoint are the viewpoints ``min_move`` to ``max_move`
 along a straight navigable segment. The panoramas at viewpoints (CLIP grid features, depth,
 embeddings, RGB points) are the expensive part and are cached per viewpoint; the future views
 (random headings) are rendered and encoded fresh at every step.
+
+A run starts from random weights or from another checkpoint's (``init``: same model config and
+CLIP, a fresh optimizer; its file's SHA-256 is recorded in every checkpoint).
 
 Runs as one process or under ``torchrun`` (DistributedDataParallel, gloo on the CPU): every rank
 walks its own houses, gradients are averaged. Checkpoints hold the model, the optimizer, the
@@ -71,6 +76,7 @@ logger = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint.pt"
 _MODEL_PRESETS = ("small", "paper")
+_FUTURE_VIEWS = ("candidates", "reachable")
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,9 @@ class PretrainConfig:
     max_samples_per_ray: int | None = None  # keep the first this many samples per ray (None: all)
     densest_per_ray: int | None = None  # keep the densest this many samples per ray (None: all)
     precision: str = "fp32"  # "fp32" or "bf16" (autocast for the MLPs and transformers)
+    # an "hnr" checkpoint (exported or a run's) whose weights start the run, with a fresh
+    # optimizer (None: random init); its model config and CLIP must be this run's
+    init: str | None = None
     train_seed: int = 2000  # first training house seed (houses train_seed .. + n_houses - 1)
     n_houses: int = 8  # training houses (split across ranks)
     n_rooms: int = 4  # rooms per generated house
@@ -95,7 +104,14 @@ class PretrainConfig:
     min_move: float = 1.0  # nearest candidate distance, metres
     max_move: float = 3.0  # farthest candidate distance, metres
     max_episode_steps: int = 15  # steps per episode (the paper: at most 15)
-    n_candidates: int = 4  # future views per step (unvisited candidates, random headings)
+    n_candidates: int = 4  # future views per step (random headings)
+    # where the future views stand: "candidates" (unvisited walk candidates, min_move-max_move
+    # m away along a straight navigable segment) or "reachable" (navigable points reachable
+    # from the agent, future_min_distance-future_max_distance m away in a straight line,
+    # walls between allowed, distance uniform: where hnr-eval places its future views)
+    future_views: str = "candidates"
+    future_min_distance: float = 0.25  # nearest "reachable" future view, metres
+    future_max_distance: float = 6.5  # farthest "reachable" future view, metres
     n_regions: int = 8  # supervised regions per future view
     render_resolution: int = 224  # side of the rendered views (CLIP resizes to its input)
     rgbd_resolution: int = 16  # side of the RGB-D image rendered per future view (0: no L_rgbd)
@@ -146,7 +162,7 @@ class PretrainConfig:
                     name, value, minimum=1, what="None or an int >= 1", wrong_type=ValueError
                 )
                 object.__setattr__(self, name, value)
-        for name in ("node_spacing", "min_move", "max_move", "lr"):
+        for name in ("node_spacing", "min_move", "max_move", "lr", "future_min_distance"):
             checks.number(name, getattr(self, name), above=0, wrong_type=ValueError)
         for name in ("weight_decay", "grad_clip"):
             checks.number(name, getattr(self, name), minimum=0, wrong_type=ValueError)
@@ -154,6 +170,15 @@ class PretrainConfig:
             raise ValueError(
                 f"max_move: expected more than min_move = {self.min_move}, got {self.max_move}"
             )
+        checks.one_of("future_views", self.future_views, _FUTURE_VIEWS)
+        checks.number("future_max_distance", self.future_max_distance, wrong_type=ValueError)
+        if self.future_max_distance <= self.future_min_distance:
+            raise ValueError(
+                f"future_max_distance: expected more than future_min_distance = "
+                f"{self.future_min_distance}, got {self.future_max_distance}"
+            )
+        if self.init is not None:
+            checks.text("init", self.init, what="None or a checkpoint path", wrong_type=ValueError)
         if self.rgbd_resolution:
             checks.divisor(
                 "rgbd_resolution", self.rgbd_resolution, "render_resolution", self.render_resolution
@@ -284,8 +309,10 @@ def _save(
     cfg: PretrainConfig,
     rank: int,
     world: int,
+    init_info: dict[str, Any],
 ) -> None:
-    """Gather every rank's state and write the checkpoint on rank 0 (collective call)."""
+    """Gather every rank's state and write the checkpoint on rank 0 (collective call).
+    ``init_info``: the provenance of the weights the run started from (``init``)."""
     state = {"sampler": sampler.state_dict(), "torch_rng": torch.get_rng_state()}
     states = _gather(state, world)
     if rank != 0:
@@ -296,6 +323,7 @@ def _save(
             "pretrain_config": dataclasses.asdict(cfg),
             "clip": cfg.clip,
             "clip_sha256": clip_file_sha256(cfg.clip),
+            **init_info,
         },
         optimizer=optimizer.state_dict(),
         step=step,
@@ -345,6 +373,7 @@ def pretrain(
     sampler = EpisodeSampler(cfg, encoder, seeds, (cfg.seed, rank))
     torch.manual_seed(cfg.seed * 1000 + rank)  # dropout
     step = 0
+    init_info = _init_provenance(cfg, model.cfg)
     if resume_checkpoint(ckpt_path, cfg.resume) is not None:
         ckpt = load_checkpoint(ckpt_path, expected_model="hnr")
         saved_cfg = HNRConfig.from_dict(dict(ckpt.config))
@@ -365,6 +394,9 @@ def pretrain(
         sampler.load_state_dict(mine["sampler"])
         torch.set_rng_state(mine["torch_rng"])
         logger.info("resumed from %s at step %d", ckpt_path, step)
+    elif cfg.init is not None:
+        model.load_state_dict(load_checkpoint(cfg.init, expected_model="hnr").state["model"])
+        logger.info("weights from %s", cfg.init)
     if rank == 0:
         write_run_files(
             run_dir,
@@ -463,14 +495,14 @@ def pretrain(
             logger.info("step %d: %s", step, last)
             window, window_views, window_start = {}, 0, now
         if step % cfg.checkpoint_every == 0 or step == cfg.steps or over:
-            _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world)
+            _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world, init_info)
             tb.flush()
         if over:
             stopped_by_budget = True
             logger.info("time budget of %s min reached at step %d", cfg.time_budget_min, step)
             break
     if step == 0:
-        _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world)
+        _save(ckpt_path, model, optimizer, step, sampler, cfg, rank, world, init_info)
     tb.close()
     if world > 1:
         dist.barrier()
@@ -482,6 +514,39 @@ def pretrain(
         minutes=(time.monotonic() - start_time) / 60.0,
         stopped_by_budget=stopped_by_budget,
     )
+
+
+def _init_provenance(cfg: PretrainConfig, model_cfg: HNRConfig) -> dict[str, Any]:
+    """Check that ``cfg.init`` (if any) fits this run and return its provenance for the
+    checkpoints: ``{"init": path, "init_sha256": ..., "init_step": ...}`` (``{}`` without).
+
+    Raises:
+        ValueError: the init checkpoint has another model config, or was trained against
+            another CLIP file than ``cfg.clip`` (both named).
+    """
+    if cfg.init is None:
+        return {}
+    ckpt = load_checkpoint(cfg.init, expected_model="hnr")
+    try:
+        saved = HNRConfig.from_dict(dict(ckpt.config))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"init: {cfg.init!r} has an invalid HNRConfig: {exc}") from exc
+    if saved != model_cfg:
+        raise ValueError(
+            f"init: {cfg.init!r} has another model config ({saved}) than this run ({model_cfg})"
+        )
+    extra = ckpt.extra if isinstance(ckpt.extra, dict) else {}
+    theirs, ours = extra.get("clip_sha256"), clip_file_sha256(cfg.clip)
+    if theirs != ours:
+        raise ValueError(
+            f"init: {cfg.init!r} was trained against the CLIP file with SHA-256 {theirs}, "
+            f"this run's clip {cfg.clip!r} has {ours}"
+        )
+    return {
+        "init": str(cfg.init),
+        "init_sha256": file_sha256(cfg.init),
+        "init_step": int(ckpt.state.get("step", 0)),
+    }
 
 
 def clip_file_sha256(spec: str) -> str | None:

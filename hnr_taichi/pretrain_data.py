@@ -151,7 +151,7 @@ class HouseViews:
 
 @dataclass
 class Batch:
-    """One navigation step's supervision (future views at ``n_views`` candidates)."""
+    """One navigation step's supervision (``n_views`` future views)."""
 
     cloud: FeatureCloud  # the agent's feature cloud so far
     rgb_cloud: RGBPointCloud  # RGB points of the observed panoramas
@@ -244,22 +244,54 @@ class EpisodeSampler:
             if not cands:
                 self.episode = None
                 continue
-            n = min(cfg.n_candidates, len(cands))
-            pick = [cands[i] for i in self.rng.choice(len(cands), size=n, replace=False)]
-            yaws = self.rng.uniform(0.0, 2.0 * math.pi, size=n)
-            batch = self._make_batch(house, ep["path"], pick, yaws)
-            ep["path"].append(int(pick[int(self.rng.integers(n))]))
+            if cfg.future_views == "candidates":
+                n = min(cfg.n_candidates, len(cands))
+                pick = [cands[i] for i in self.rng.choice(len(cands), size=n, replace=False)]
+                positions = house.nodes[pick]
+            else:  # the walk moves to a candidate, the future views stand anywhere reachable
+                pick = cands
+                positions = self._reachable_points(house, node, cfg.n_candidates)
+                if not len(positions):
+                    self.episode = None
+                    continue
+            yaws = self.rng.uniform(0.0, 2.0 * math.pi, size=len(positions))
+            batch = self._make_batch(house, ep["path"], positions, yaws)
+            ep["path"].append(int(pick[int(self.rng.integers(len(pick)))]))
             ep["t"] += 1
             return batch
         raise RuntimeError("no episode with candidates found in 10000 tries")
 
+    def _reachable_points(self, house: HouseViews, node: int, n: int) -> np.ndarray:
+        """Up to ``n`` future-view positions ``[m, 3]`` for ``future_views="reachable"``:
+        navigable points reachable from viewpoint ``node``, at a straight-line distance drawn
+        uniformly from ``future_min_distance`` to ``future_max_distance`` in a uniform
+        direction (walls between allowed), at the viewpoint's floor height."""
+        cfg = self.cfg
+        agent = house.nodes[node]
+        grid = house.world.occupancy
+        label = int(grid.component_of(agent))
+        if label < 0:
+            raise ValueError(f"house seed {house.seed}: viewpoint {node} is not navigable")
+        kept: list[np.ndarray] = []
+        for _ in range(20):
+            r = self.rng.uniform(cfg.future_min_distance, cfg.future_max_distance, size=8 * n)
+            a = self.rng.uniform(0.0, 2.0 * math.pi, size=8 * n)
+            q = np.repeat(agent[None], 8 * n, axis=0)
+            q[:, 0] += r * np.cos(a)
+            q[:, 1] += r * np.sin(a)
+            ok = grid.component_of(q) == label
+            kept.extend(q[ok][: n - len(kept)])
+            if len(kept) == n:
+                break
+        return np.asarray(kept, np.float64).reshape(-1, 3)
+
     def _make_batch(
-        self, house: HouseViews, path: Sequence[int], pick: Sequence[int], yaws: np.ndarray
+        self, house: HouseViews, path: Sequence[int], positions: np.ndarray, yaws: np.ndarray
     ) -> Batch:
         cfg = self.cfg
         res = cfg.render_resolution
         cloud, rgb_cloud = house.path_clouds(path)
-        positions = house.nodes[list(pick)]
+        positions = np.asarray(positions, np.float64)
         real = house.world.render_views(positions, yaws, resolution=res, ids=False)
         cam = positions.copy()
         cam[:, 2] += geometry.CAMERA_HEIGHT
@@ -268,7 +300,7 @@ class EpisodeSampler:
         target_views = self.encoder.image_embeddings(rgb)
         gh, gw = self.encoder.grid_size
         n_cells = gh * gw
-        n_views = len(pick)
+        n_views = len(positions)
         k = min(cfg.n_regions, n_cells)
         cells = np.stack([self.rng.choice(n_cells, size=k, replace=False) for _ in range(n_views)])
         from .clip import grid_cell_boxes

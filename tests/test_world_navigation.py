@@ -181,3 +181,48 @@ def test_path_tree_gives_paths_as_short_as_per_start_dijkstra(grid):
         assert _polyline_length(reused) == pytest.approx(_polyline_length(direct), abs=0.1)
     with pytest.raises(ValueError, match="tree"):
         grid.shortest_path([2.0, 0.5, 0.0], [5.0, 2.5, 0.0], tree)
+
+
+def _two_islands() -> OccupancyGrid:
+    """A 6 x 2 m floor cut in two by a wall at x = 3, both sides navigable (from_mesh keeps
+    one component; this grid keeps both)."""
+    floor = trimesh.Trimesh([[0, 0, 0], [6, 0, 0], [6, 2, 0], [0, 2, 0]], [[0, 1, 2], [0, 2, 3]])
+    wall = trimesh.creation.box(extents=(0.3, 2.0, 2.0))
+    wall.apply_translation((3, 1, 1))
+    g = OccupancyGrid.from_mesh(mesh_data_from_trimesh(trimesh.util.concatenate([floor, wall])))
+    ij = np.stack(np.meshgrid(*[np.arange(n) for n in g.shape], indexing="ij"), -1)
+    xy = g.cell_centre(ij.reshape(-1, 2)).reshape(*g.shape, 2)
+    x, y = xy[..., 0], xy[..., 1]
+    nav = g.free & (np.abs(x - 3.0) > 0.5) & (x > 0.3) & (x < 5.7) & (y > 0.3) & (y < 1.7)
+    return OccupancyGrid(g.origin, g.cell_size, g.floor_z, g.free, nav)
+
+
+@pytest.fixture(scope="module")
+def islands() -> OccupancyGrid:
+    return _two_islands()
+
+
+def test_components_tell_the_two_sides_of_a_wall_apart(islands):
+    g = islands
+    left, right = g.component_of([1.0, 1.0]), g.component_of([5.0, 1.0, 0.0])
+    assert left >= 0 and right >= 0 and left != right
+    assert g.component_of([1.5, 0.8]) == left
+    labels = g.component_of(np.array([[1.0, 1.0], [5.0, 1.0], [3.0, 1.0], [np.nan, 1.0]]))
+    assert labels.tolist() == [left, right, -1, -1]  # the wall and NaN are not navigable
+    assert math.isinf(g.geodesic_distance([1.0, 1.0], [5.0, 1.0]))
+    with pytest.raises(ValueError, match="points"):
+        g.component_of(np.zeros((2, 4)))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.floats(0.0, 6.0), min_size=2, max_size=2),
+    st.lists(st.floats(0.0, 2.0), min_size=2, max_size=2),
+)
+def test_same_component_exactly_when_the_geodesic_distance_is_finite(islands, xs, ys):
+    g = islands
+    a, b = np.array([xs[0], ys[0]]), np.array([xs[1], ys[1]])
+    la, lb = g.component_of(a), g.component_of(b)
+    assert (la >= 0) == bool(g.is_navigable(a)) and (lb >= 0) == bool(g.is_navigable(b))
+    if la >= 0 and lb >= 0:
+        assert (la == lb) == math.isfinite(g.geodesic_distance(a, b))

@@ -24,7 +24,7 @@ import numpy as np
 import open3d as o3d
 from scipy import ndimage
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from hnr_taichi.world.mesh import MeshData
 
@@ -102,6 +102,7 @@ class OccupancyGrid:
     _graph: Any = field(default=None, repr=False)
     _index: Any = field(default=None, repr=False)
     _clearance: Any = field(default=None, repr=False)
+    _components: Any = field(default=None, repr=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -343,6 +344,31 @@ class OccupancyGrid:
         raise ValueError(
             f"{name}: expected a point in the navigable region (within {snap} m), got {p.tolist()}"
         )
+
+    def component_of(self, points: Any) -> np.ndarray:
+        """Integer labels ``[n]`` (or a scalar) of the path graph's connected components at
+        world points ``[n, 2|3]``; -1 where a point is not navigable (NaN included).
+
+        Two navigable points have the same label exactly when the geodesic distance between
+        them is finite: the labels are those of the graph :meth:`geodesic_distance` searches.
+        """
+        p = np.asarray(points, np.float64)
+        if p.ndim not in (1, 2) or p.shape[-1] not in (2, 3):
+            raise ValueError(f"points: expected [n, 2|3] or [2|3] world points, got {p.shape}")
+        single = p.ndim == 1
+        p = np.atleast_2d(p)[:, :2]
+        if self._graph is None:
+            self._build_graph()
+        if self._components is None:
+            _, self._components = connected_components(self._graph, directed=False)
+        finite = np.isfinite(p).all(-1)
+        ij = self._cell_of(self.origin, self.cell_size, np.where(finite[:, None], p, 0.0))
+        ok = self._inside(ij) & finite
+        node = np.full(len(p), -1, np.int64)
+        node[ok] = self._index[ij[ok, 0], ij[ok, 1]]
+        out = np.full(len(p), -1, np.int64)
+        out[node >= 0] = self._components[node[node >= 0]]
+        return out[0] if single else out
 
     def distance_field(self, point: Any) -> np.ndarray:
         """Geodesic distance ``[nx, ny]`` in metres from a world point to every cell
