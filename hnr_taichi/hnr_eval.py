@@ -4,7 +4,9 @@ future views, per distance bin, with its baselines and ablations.
 Holds :class:`EvalConfig` (the settings, from which ``hnr-eval``'s options are generated),
 :func:`evaluate` (held-out houses, random observation walks, future views in the distance
 bins :data:`BIN_NAMES`, view and region cosine similarities of HNR, the ``mean_embedding`` and
-``nearest_view`` baselines, the no-positional-embedding model and the K ablation),
+``nearest_view`` baselines, the no-positional-embedding model, the K ablation and other
+checkpoints on the same views, ``compare``), :func:`paired_differences` (a model minus another
+on the same future views, intervals from a bootstrap over episodes),
 :func:`adapt_k` (K' < K nearest features at inference, through
 :meth:`hnr_taichi.model.HNR.with_k_neighbors`) and :func:`plot_png` (the figure). The command
 line is :mod:`hnr_taichi.cli.eval_hnr`; its docstring describes the protocol.
@@ -16,6 +18,7 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +33,15 @@ from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.model import HNR, HNRConfig
 from hnr_taichi.provenance import git_revision, read_versions
 
-__all__ = ["BIN_EDGES", "BIN_NAMES", "EvalConfig", "adapt_k", "evaluate", "plot_png"]
+__all__ = [
+    "BIN_EDGES",
+    "BIN_NAMES",
+    "EvalConfig",
+    "adapt_k",
+    "evaluate",
+    "paired_differences",
+    "plot_png",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +59,10 @@ class EvalConfig:
     no_pos_checkpoint: str | None = None  # a model trained with use_pos_embedding=False
     k_checkpoints: tuple[str, ...] = ()  # "K=PATH" models trained with other K (e.g. 6=...)
     k_values: tuple[int, ...] = (1, 2, 4, 6)  # K nearest features at inference (ablation)
+    # "NAME=PATH" other HNR checkpoints rendered on the same future views, each with its
+    # paired difference to checkpoint (bootstrap over episodes) in "comparisons"
+    compare: tuple[str, ...] = ()
+    n_bootstrap: int = 2000  # resamples of the comparisons' intervals
     clip: str | None = None  # CLIP weights (None: the spec recorded in the checkpoint)
     clip_seed: int = 0  # seed of random CLIP weights (clip == "random" only)
     eval_seed: int = 5000  # first held-out house seed
@@ -80,6 +95,7 @@ class EvalConfig:
             ("eval_seed", 0),
             ("seed", 0),
             ("threads", 0),
+            ("n_bootstrap", 100),
         ):
             value = checks.integer(
                 name, getattr(self, name), minimum=minimum, wrong_type=ValueError
@@ -89,6 +105,9 @@ class EvalConfig:
             checks.integer("k_values", k, minimum=1, maximum=64, wrong_type=ValueError)
         for item in self.k_checkpoints:
             _parse_k_checkpoint(item)
+        names = [_parse_compare(item)[0] for item in self.compare]
+        if len(set(names)) != len(names):
+            raise ValueError(f"compare: expected distinct names, got {names}")
         radius = checks.number(
             "coverage_radius", self.coverage_radius, above=0.0, wrong_type=ValueError
         )
@@ -104,6 +123,23 @@ def _parse_k_checkpoint(item: str) -> tuple[int, str]:
     if not sep or not k.strip().isdigit() or not path:
         raise ValueError(f"k_checkpoints: expected 'K=PATH' entries, got {item!r}")
     return int(k), path
+
+
+_RESERVED = ("hnr", "mean_embedding", "nearest_view", "no_pos_embedding", "count")
+
+
+def _parse_compare(item: str) -> tuple[str, str]:
+    name, sep, path = str(item).partition("=")
+    name = name.strip()
+    if not sep or not path or not name.replace("_", "").replace("-", "").isalnum():
+        raise ValueError(
+            f"compare: expected 'NAME=PATH' entries (NAME: letters, digits, _ or -), got {item!r}"
+        )
+    if name in _RESERVED or (name[0] == "k" and name[1:].isdigit()):
+        raise ValueError(
+            f"compare: the name {name!r} is taken by a row of the report, pick another"
+        )
+    return name, path
 
 
 # ----------------------------------------------------------------------------- models
@@ -298,6 +334,21 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
             variants[f"k{k}"] = m
     if cfg.no_pos_checkpoint:
         variants["no_pos_embedding"] = _load_model(cfg.no_pos_checkpoint)[0]
+    compared: list[str] = []  # models paired with "hnr" in "comparisons"
+    if cfg.no_pos_checkpoint:
+        compared.append("no_pos_embedding")
+    for item in cfg.compare:
+        name, path = _parse_compare(item)
+        other, other_ckpt = _load_model(path)
+        other_extra = other_ckpt.extra if isinstance(other_ckpt.extra, dict) else {}
+        if other_extra.get("clip_sha256") != extra.get("clip_sha256"):
+            raise ValueError(
+                f"compare: {path!r} predicts the CLIP with SHA-256 "
+                f"{other_extra.get('clip_sha256')}, checkpoint {cfg.checkpoint!r} the one with "
+                f"{extra.get('clip_sha256')}"
+            )
+        variants[name] = other.eval()
+        compared.append(name)
 
     rng = np.random.default_rng([cfg.seed, 31])
     res = cfg.render_resolution
@@ -307,10 +358,11 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
     # coverage: each future view's observed fraction, and the view cosines split by it
     cover_acc, cover_view_acc = _Acc(), _Acc()
     n_views_total = 0
+    per_view: list[dict[str, Any]] = []  # every future view: episode, bin, coverage, cosines
     t0 = time.monotonic()
     for h in range(cfg.n_houses):
         world = World.from_seed(cfg.eval_seed + h, cfg.n_rooms)
-        for _ in range(cfg.episodes_per_house):
+        for e in range(cfg.episodes_per_house):
             path = _walk(world, rng, cfg)
             cloud = FeatureCloud.empty(encoder.embed_dim)
             obs_pos, obs_yaw, obs_emb, obs_rgb = [], [], [], []
@@ -377,6 +429,8 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
                 cover_acc.add("observed_fraction", b, observed[i : i + 1])
                 group = coverage_group(float(observed[i]))
                 cover_view_acc.add(f"hnr {group}", b, _cos(preds["hnr"].views[i], target[i]))
+                for name in compared:
+                    cover_view_acc.add(f"{name} {group}", b, _cos(preds[name].views[i], target[i]))
                 cover_view_acc.add(f"nearest_view {group}", b, _cos(all_emb[nearest[i]], target[i]))
                 view_acc.add("nearest_view", b, _cos(all_emb[nearest[i]], target[i]))
                 region_acc.add("nearest_view", b, _cos(near_crops[i], crops[i]))
@@ -384,10 +438,24 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
                     view_acc.add("mean_embedding", b, _cos(mean_view, target[i]))
                 if mean_region is not None:
                     region_acc.add("mean_embedding", b, _cos(mean_region[None], crops[i]))
+                record: dict[str, Any] = {
+                    "house": cfg.eval_seed + h,
+                    "episode": h * cfg.episodes_per_house + e,
+                    "bin": b,
+                    "distance_m": float(np.linalg.norm(pos[i, :2] - agent[:2])),
+                    "observed_fraction": float(observed[i]),
+                    "view": {"nearest_view": float(_cos(all_emb[nearest[i]], target[i]))},
+                    "region": {},
+                }
                 for name, out in preds.items():
-                    view_acc.add(name, b, _cos(out.views[i], target[i]))
+                    cv = _cos(out.views[i], target[i])
+                    view_acc.add(name, b, cv)
                     reg = out.regions[i].reshape(n_cells, -1)[cells[i]]
-                    region_acc.add(name, b, _cos(reg, crops[i]))
+                    cr = _cos(reg, crops[i])
+                    region_acc.add(name, b, cr)
+                    record["view"][name] = float(cv)
+                    record["region"][name] = float(cr.mean())
+                per_view.append(record)
             n_views_total += n
         logger.info("house %d done: %d future views so far", cfg.eval_seed + h, n_views_total)
     view = view_acc.summary()
@@ -396,7 +464,7 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
     by_group = cover_view_acc.summary()
     by_group.pop("count", None)
     for group in COVERAGE_GROUPS:  # every group listed, empty ones as None
-        for method in ("hnr", "nearest_view"):
+        for method in ("hnr", "nearest_view", *compared):
             for key in (f"{method} {group}", f"{method} {group}_std"):
                 by_group.setdefault(key, [None] * len(BIN_NAMES))
         lists = cover_view_acc.values.get(f"hnr {group}", [[] for _ in BIN_NAMES])
@@ -431,6 +499,10 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
             "observed_fraction": fraction.get("observed_fraction"),
             "view": by_group,
         },
+        "comparisons": {
+            name: paired_differences(per_view, name, "hnr", cfg.n_bootstrap) for name in compared
+        },
+        "per_view": per_view,
         "n_future_views": n_views_total,
         "checkpoint": str(cfg.checkpoint),
         "clip": clip_spec,
@@ -440,6 +512,82 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
         "versions": read_versions(),
         "git_revision": git_revision(),
     }
+
+
+def paired_differences(
+    per_view: Sequence[Mapping[str, Any]],
+    method: str,
+    baseline: str,
+    n_bootstrap: int = 2000,
+    confidence: float = 0.95,
+) -> dict[str, Any]:
+    """``method`` minus ``baseline`` on the same future views, per distance bin: the mean
+    difference of the view and region cosines and a percentile bootstrap interval that
+    resamples episodes (the views of an episode share its observations: the independent unit
+    is the episode), ``sum_e S_e / sum_e n_e`` over the drawn episodes (scipy.stats.bootstrap,
+    paired); also the view difference per coverage group.
+
+    ``per_view``: the records of :func:`evaluate`'s ``"per_view"`` (``episode``, ``bin``,
+    ``observed_fraction``, ``view`` and ``region`` dicts of cosines by method).
+    """
+    from scipy.stats import bootstrap
+
+    for name in (method, baseline):
+        if per_view and name not in per_view[0]["view"]:
+            raise ValueError(f"method: {name!r} is not among the evaluated methods")
+    n_bootstrap = checks.integer("n_bootstrap", n_bootstrap, minimum=100, wrong_type=ValueError)
+
+    def ratio(sums: np.ndarray, counts: np.ndarray, axis: int = -1) -> np.ndarray:
+        return sums.sum(axis=axis) / counts.sum(axis=axis)
+
+    out: dict[str, Any] = {"baseline": baseline, "unit": "episode", "confidence": confidence}
+    for level in ("view", "region"):
+        means, cis, n_eps = [], [], []
+        for b in range(len(BIN_NAMES)):
+            diffs: dict[int, list[float]] = {}
+            for r in per_view:
+                if r["bin"] == b:
+                    diffs.setdefault(int(r["episode"]), []).append(
+                        float(r[level][method]) - float(r[level][baseline])
+                    )
+            if not diffs:
+                means.append(None)
+                cis.append(None)
+                n_eps.append(0)
+                continue
+            sums = np.array([sum(v) for v in diffs.values()])
+            counts = np.array([len(v) for v in diffs.values()], dtype=np.float64)
+            means.append(float(sums.sum() / counts.sum()))
+            n_eps.append(len(diffs))
+            if len(diffs) < 2:
+                cis.append(None)
+                continue
+            res = bootstrap(
+                (sums, counts),
+                ratio,
+                paired=True,
+                vectorized=True,
+                n_resamples=n_bootstrap,
+                confidence_level=confidence,
+                method="percentile",
+                random_state=np.random.default_rng(b),
+            )
+            ci = res.confidence_interval
+            cis.append([float(ci.low), float(ci.high)])
+        out[level] = {"mean": means, "ci": cis, "n_episodes": n_eps}
+    by_group: dict[str, list[float | None]] = {}
+    for group in COVERAGE_GROUPS:
+        row: list[float | None] = []
+        for b in range(len(BIN_NAMES)):
+            d = [
+                float(r["view"][method]) - float(r["view"][baseline])
+                for r in per_view
+                if r["bin"] == b and coverage_group(float(r["observed_fraction"])) == group
+            ]
+            row.append(float(np.mean(d)) if d else None)
+        by_group[group] = row
+    out["view_by_coverage"] = by_group
+    return out
 
 
 # ----------------------------------------------------------------------------- plot

@@ -454,7 +454,11 @@ def hnr_eval_figure(result: Mapping[str, Any]) -> Any:
         axes = fig.subplots(1, n_panels, sharey=True)
         panels = [("view", "whole future view"), ("region", "regions (crops)")]
         for ax, (key, title) in zip(axes, panels, strict=False):
-            for name, (label, colour, marker) in _HNR_SERIES.items():
+            series_styles = dict(_HNR_SERIES)
+            for j, name in enumerate(result.get("comparisons") or {}):
+                if name not in series_styles:  # hnr-eval --compare: one more line each
+                    series_styles[name] = (name, COLOURS[(5 + j) % len(COLOURS)], "v")
+            for name, (label, colour, marker) in series_styles.items():
                 series = (result.get(key) or {}).get(name)
                 if not series:
                     continue

@@ -16,9 +16,9 @@ from hnr_taichi.model import HNR, HNRConfig
 D = 512
 
 
-def _save(path, use_pos_embedding: bool = True) -> None:
+def _save(path, use_pos_embedding: bool = True, seed: int = 0, clip_sha256=None) -> None:
     cfg = HNRConfig.small(n_samples=24, use_pos_embedding=use_pos_embedding)
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     model = HNR(cfg)
     stats = {
         "mean_view_embedding": torch.randn(D),
@@ -26,6 +26,8 @@ def _save(path, use_pos_embedding: bool = True) -> None:
         "n_views": 10,
     }
     extra = {"pretrain_config": {"train_seed": 1000, "n_houses": 4}, "clip": "random"}
+    if clip_sha256 is not None:
+        extra["clip_sha256"] = clip_sha256
     model.save(path, extra=extra, stats=stats, step=0)
 
 
@@ -90,6 +92,11 @@ def test_eval_config_errors_name_the_field():
         EvalConfig(per_bin=0)
     with pytest.raises(ValueError, match="coverage_radius"):
         EvalConfig(coverage_radius=0.0)
+    for bad in (("a.pt",), ("hnr=a.pt",), ("k2=a.pt",), ("a b=x.pt",), ("x=a.pt", "x=b.pt")):
+        with pytest.raises(ValueError, match="compare"):
+            EvalConfig(compare=bad)
+    with pytest.raises(ValueError, match="n_bootstrap"):
+        EvalConfig(n_bootstrap=10)
 
 
 def test_observed_fraction_counts_the_cells_whose_surface_was_observed():
@@ -159,4 +166,51 @@ def test_eval_refuses_a_clip_whose_grid_is_not_the_models(tmp_path):
         checkpoint=str(ckpt), out=str(tmp_path / "eval"), **{**TINY, "clip": str(clip)}
     )
     with pytest.raises(ValueError, match="2 x 2 grid of region features.*7 x 7 regions"):
+        evaluate(cfg)
+
+
+def test_compare_pairs_other_checkpoints_on_the_same_views(tmp_path):
+    main_ckpt, same, other = tmp_path / "hnr.pt", tmp_path / "same.pt", tmp_path / "other.pt"
+    _save(main_ckpt)
+    _save(same)  # the same weights: every paired difference is exactly 0
+    _save(other, seed=1)
+    tiny = {**TINY, "n_houses": 2, "episodes_per_house": 2, "per_bin": 2, "k_values": (4,)}
+    cfg = EvalConfig(checkpoint=str(main_ckpt), compare=(f"same={same}", f"other={other}"), **tiny)
+    result = evaluate(cfg)
+    views = result["per_view"]
+    assert len(views) == result["n_future_views"] > 0
+    assert {r["episode"] for r in views} <= set(range(4))
+    assert all(set(r["view"]) == {"hnr", "same", "other", "nearest_view"} for r in views)
+    assert all(abs(r["distance_m"] - (r["bin"] + 0.5)) <= 0.75 or r["bin"] == 5 for r in views)
+    same_diff = result["comparisons"]["same"]
+    assert same_diff["baseline"] == "hnr" and same_diff["unit"] == "episode"
+    for level in ("view", "region"):
+        assert all(m in (None, 0.0) for m in same_diff[level]["mean"])
+    diff = result["comparisons"]["other"]
+    for b in range(6):
+        rows = [r for r in views if r["bin"] == b]
+        if not rows:
+            assert diff["view"]["mean"][b] is None
+            continue
+        expect = sum(r["view"]["other"] - r["view"]["hnr"] for r in rows) / len(rows)
+        assert diff["view"]["mean"][b] == pytest.approx(expect, abs=1e-9)
+        assert diff["view"]["n_episodes"][b] == len({r["episode"] for r in rows})
+        ci = diff["view"]["ci"][b]
+        if ci is not None:  # the interval holds the point estimate
+            assert ci[0] <= expect + 1e-9 and expect - 1e-9 <= ci[1]
+        # the table rows of both models are the same views' means
+        assert result["view"]["other"][b] == pytest.approx(
+            sum(r["view"]["other"] for r in rows) / len(rows), abs=1e-6
+        )
+    assert any(ci is not None and ci[0] < ci[1] for ci in diff["view"]["ci"])
+    assert set(diff["view_by_coverage"]) == {"low", "mid", "high"}
+    assert "other low" in result["coverage"]["view"]
+
+
+def test_compare_refuses_a_checkpoint_of_another_clip(tmp_path):
+    main_ckpt, other = tmp_path / "hnr.pt", tmp_path / "other.pt"
+    _save(main_ckpt, clip_sha256="aa" * 32)
+    _save(other, clip_sha256="bb" * 32)
+    cfg = EvalConfig(checkpoint=str(main_ckpt), compare=(f"x={other}",), **TINY)
+    with pytest.raises(ValueError, match=r"compare: .*bbbb.*aaaa"):
         evaluate(cfg)

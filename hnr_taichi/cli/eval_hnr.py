@@ -17,6 +17,12 @@ with K neighbours runs with K' < K by treating the farther slots as missing (exa
 computes when fewer features are within the radius); K' > K needs a model trained with K'
 (``--k-checkpoints 6=path``) and is reported as null otherwise.
 
+Other checkpoints on the same future views (``--compare NAME=PATH ...``, e.g. two trainings of
+one model): each gets its rows and, in ``comparisons``, its paired difference to
+``--checkpoint`` per bin with a 95 % bootstrap interval over episodes (an episode's views share
+its observations), for whole views and regions, and per coverage group. ``per_view`` in
+``eval.json`` holds every future view's cosines, so runs can be paired later too.
+
 Writes ``eval.json`` and ``eval.png`` (matplotlib) in ``--out``.
 
 Example::
@@ -68,6 +74,17 @@ def _table(result: dict[str, Any]) -> str:
             lines.append(f"view:hnr {group:<4}  {fmt(coverage['view'][f'hnr {group}'])}")
             counts = coverage["view"][f"count {group}"]
             lines.append(f"  count {group:<4}  " + "  ".join(f"{c:6d}" for c in counts))
+    for name, comp in (result.get("comparisons") or {}).items():
+        lines.append(f"{name} - {comp['baseline']}, paired on the same views (95 % over episodes):")
+        for level in ("view", "region"):
+            cells = [
+                "n/a"
+                if m is None
+                else (f"{m:+.3f}" if ci is None else f"{m:+.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}]")
+                for m, ci in zip(comp[level]["mean"], comp[level]["ci"], strict=True)
+            ]
+            for b, cell in zip(result["bins"], cells, strict=True):
+                lines.append(f"  {level:<6} {b:>4} m  {cell}")
     return "\n".join(lines)
 
 
