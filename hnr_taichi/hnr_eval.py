@@ -230,16 +230,15 @@ def coverage_group(fraction: float) -> str:
     return next((g for g in COVERAGE_GROUPS if fraction < COVERAGE_EDGES[g][1]), "high")
 
 
-def observed_fraction(
+def observed_cells(
     cloud: Any, depth: torch.Tensor, poses: torch.Tensor, grid: tuple[int, int], radius: float
-) -> torch.Tensor:
-    """Per future view ``[n]``: the fraction of its ``grid`` cells with a true surface (depth >
-    0) whose surface point (the cell's median depth, lifted as the cloud's features are) lies
-    within ``radius`` of a feature of ``cloud``; 0 for a view with no surface in range.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per view and ``grid`` cell ``[n, gh * gw]``: ``(observed, valid)``. ``valid``: the cell
+    has a true surface (depth > 0); ``observed``: valid, and its surface point (the cell's
+    median depth, lifted as the cloud's features are) lies within ``radius`` of a feature of
+    ``cloud``.
 
     ``depth [n, H, W]`` is the views' true z-depth, ``poses [n, 4, 4]`` their camera-to-world.
-    How much of a future view the observations reach: what HNR can render from them rather
-    than infer from its prior.
     """
     from hnr_taichi.feature_cloud import lift_features
     from hnr_taichi.ops import build_hash_grid, radius_knn
@@ -249,14 +248,29 @@ def observed_fraction(
     small = depth.float()
     if tuple(small.shape[1:]) != (gh, gw):
         small = geometry.downsize_depth(small, gh, gw)
-    dummy = torch.zeros(n, gh, gw, 1)
-    cells = lift_features(dummy, small, poses.float(), keep_invalid=True)
     valid = (small > 0).reshape(n, gh * gw)
     if len(cloud) == 0:
-        return torch.zeros(n)
+        return torch.zeros_like(valid), valid
+    dummy = torch.zeros(n, gh, gw, 1)
+    cells = lift_features(dummy, small, poses.float(), keep_invalid=True)
     pts = cloud.positions.detach().float().contiguous()
     nb = radius_knn(build_hash_grid(pts, radius), cells.positions.float(), 1, radius)
-    near = (nb.counts > 0).reshape(n, gh * gw) & valid
+    return (nb.counts > 0).reshape(n, gh * gw) & valid, valid
+
+
+def observed_fraction(
+    cloud: Any, depth: torch.Tensor, poses: torch.Tensor, grid: tuple[int, int], radius: float
+) -> torch.Tensor:
+    """Per future view ``[n]``: the fraction of its ``grid`` cells with a true surface (depth >
+    0) whose surface point (the cell's median depth, lifted as the cloud's features are) lies
+    within ``radius`` of a feature of ``cloud`` (:func:`observed_cells`); 0 for a view with no
+    surface in range.
+
+    ``depth [n, H, W]`` is the views' true z-depth, ``poses [n, 4, 4]`` their camera-to-world.
+    How much of a future view the observations reach: what HNR can render from them rather
+    than infer from its prior.
+    """
+    near, valid = observed_cells(cloud, depth, poses, grid, radius)
     return near.sum(1).float() / valid.sum(1).clamp(min=1).float()
 
 

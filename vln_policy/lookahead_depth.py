@@ -15,7 +15,10 @@ there (the predictor's training targets; `vln_policy.waypoints.waypoint_recall`)
 - ``feature_7x7_nearest16``: the same, nearest to 16 x 16 (the agent before the RGB-D branch).
 
 Also the mean absolute depth error of each rendered source against the real depth at the same
-resolution (pixels with a return), and the seconds per predicted panorama. The command line is
+resolution (pixels with a return), split by whether a pixel's true surface point lies within
+``coverage_radius`` of an observed feature (`hnr_taichi.hnr_eval.observed_cells`: what HNR can
+render from the observations, against what it must infer), and the seconds per predicted
+panorama. The command line is
 `vln_policy.cli.lookahead_depth` (``scripts/eval_lookahead_depth.py``).
 """
 
@@ -50,15 +53,19 @@ def evaluate_lookahead_depth(
     resolutions: Sequence[int] = (12,),
     upsample: int = 64,
     view_resolution: int = 112,
+    coverage_radius: float = 0.5,
 ) -> dict:
     """The comparison above on ``episodes`` (those with more than ``observed`` path nodes);
     ``world_for(episode)`` gives its `World`. Returns the JSON-ready summary."""
     from hnr_taichi.feature_cloud import FeatureCloud, RGBPointCloud
+    from hnr_taichi.hnr_eval import observed_cells
     from vln_policy.agent import AgentConfig, lift_observation
     from vln_policy.waypoints import free_distances, waypoint_recall, waypoint_targets
 
     if observed < 1:
         raise ValueError(f"observed: expected an int >= 1, got {observed!r}")
+    if not (isinstance(coverage_radius, (int, float)) and 0 < coverage_radius < math.inf):
+        raise ValueError(f"coverage_radius: expected metres > 0, got {coverage_radius!r}")
     side = AgentConfig().rgb_points_per_side
     hits: dict[str, list[int]] = {}
     errors: dict[str, list[float]] = {}
@@ -75,10 +82,23 @@ def evaluate_lookahead_depth(
         h[2] += int(pred.mask.sum())
         h[3] += 1
 
-    def error(name: str, depth: torch.Tensor, real: torch.Tensor) -> None:
+    # per source: [sum |error| observed, observed pixels, sum |error| unobserved, pixels]
+    split: dict[str, list[float]] = {}
+
+    def error(name: str, depth: torch.Tensor, real: torch.Tensor, poses: torch.Tensor) -> None:
         ref = F.interpolate(real, size=depth.shape[-2:], mode="area")
         valid = ref > 0
-        errors.setdefault(name, []).append(float((depth - ref).abs()[valid].mean()))
+        err = (depth - ref).abs()
+        errors.setdefault(name, []).append(float(err[valid].mean()))
+        r, c = depth.shape[-2:]
+        near, _ = observed_cells(cloud, real[0], poses, (int(r), int(c)), coverage_radius)
+        near = near.reshape(valid.shape) & valid
+        far = valid & ~near
+        acc = split.setdefault(name, [0.0, 0.0, 0.0, 0.0])
+        acc[0] += float(err[near].sum())
+        acc[1] += float(near.sum())
+        acc[2] += float(err[far].sum())
+        acc[3] += float(far.sum())
 
     for ep in episodes:
         path = np.asarray(ep.reference_path, np.float64)
@@ -103,22 +123,22 @@ def evaluate_lookahead_depth(
         score("real_16_up", F.interpolate(real16, size=(upsample, upsample), mode="bilinear"), free)
         prepared = hnr.prepare(cloud)
         pos, hd = torch.as_tensor(target)[None], torch.tensor([h])
+        poses = geometry.panorama_poses(pos, hd)[0]
         with torch.no_grad():
             t0 = time.perf_counter()
             out = hnr.render_panoramas(prepared, pos, hd)
             seconds.setdefault("feature_7x7", []).append(time.perf_counter() - t0)
             d7 = out.depth.float()
-            error("feature_7x7", d7, real_t)
+            error("feature_7x7", d7, real_t, poses)
             score(
                 "feature_7x7", F.interpolate(d7, size=(upsample, upsample), mode="bilinear"), free
             )
             score("feature_7x7_nearest16", F.interpolate(d7, size=(16, 16), mode="nearest"), free)
-            poses = geometry.panorama_poses(pos, hd)[0]
             for r in resolutions:
                 t0 = time.perf_counter()
                 d = hnr.render_rgbd(prepared, rgb, poses, resolution=r).depth.float()[None]
                 seconds.setdefault(f"rgbd_{r}", []).append(time.perf_counter() - t0)
-                error(f"rgbd_{r}", d, real_t)
+                error(f"rgbd_{r}", d, real_t, poses)
                 up = F.interpolate(d, size=(upsample, upsample), mode="bilinear")
                 score(f"rgbd_{r}", up, free)
         n_used += 1
@@ -130,6 +150,25 @@ def evaluate_lookahead_depth(
             "n_total": n_total,
             "candidates_per_panorama": n_cand / max(n_pano, 1),
             "depth_l1_m": float(np.mean(errors[name])) if name in errors else None,
+            **_split_row(split.get(name)),
             "seconds_per_panorama": float(np.median(seconds[name])) if name in seconds else None,
         }
-    return {"n_panoramas": n_used, "observed": observed, "upsample": upsample, "rows": rows}
+    return {
+        "n_panoramas": n_used,
+        "observed": observed,
+        "upsample": upsample,
+        "coverage_radius_m": coverage_radius,
+        "rows": rows,
+    }
+
+
+def _split_row(acc: list[float] | None) -> dict:
+    """The depth error of a source's observed and unobserved pixels (pooled over pixels)."""
+    if acc is None:
+        return {}
+    obs_sum, obs_n, far_sum, far_n = acc
+    return {
+        "depth_l1_observed_m": obs_sum / obs_n if obs_n else None,
+        "depth_l1_unobserved_m": far_sum / far_n if far_n else None,
+        "observed_pixel_fraction": obs_n / (obs_n + far_n) if obs_n + far_n else None,
+    }

@@ -54,6 +54,9 @@ class LookaheadDepthConfig:
     resolutions: tuple[int, ...] = (8, 12, 16)  # sides of HNR's RGB-D depth per view
     upsample: int = 64  # side the rendered depth is upsampled to for the predictor
     view_resolution: int = 112  # side of the real views in pixels
+    # a pixel counts as observed when its true surface lies within this distance of an
+    # observed feature (the depth error is split by it)
+    coverage_radius: float = 0.5
     threads: int = 1  # torch CPU threads
     out: Path = Path("outputs/lookahead_depth.json")  # output JSON file
 
@@ -66,6 +69,7 @@ class LookaheadDepthConfig:
             ("--threads", self.threads),
         ):
             checks.integer(name, value, minimum=1, wrong_type=ValueError)
+        checks.number("--coverage-radius", self.coverage_radius, above=0, wrong_type=ValueError)
         if not self.resolutions:
             raise ValueError("--resolutions: expected ints >= 1, got []")
         for r in self.resolutions:
@@ -110,6 +114,7 @@ def run(args: LookaheadDepthConfig) -> int:
         resolutions=list(args.resolutions),
         upsample=args.upsample,
         view_resolution=args.view_resolution,
+        coverage_radius=args.coverage_radius,
     )
     summary.update(
         episodes=str(args.episodes),
@@ -120,12 +125,23 @@ def run(args: LookaheadDepthConfig) -> int:
     )
     atomic_write_json(args.out, summary, indent=2)
     print(f"{summary['n_panoramas']} predicted panoramas ({args.observed} observed nodes each)")
-    print(f"{'depth source':24s} {'recall':>7s} {'cands':>6s} {'L1 m':>6s} {'s/pano':>7s}")
+    print(
+        f"{'depth source':24s} {'recall':>7s} {'cands':>6s} {'L1 m':>6s} {'obs':>6s} "
+        f"{'unobs':>6s} {'obs %':>6s} {'s/pano':>7s}"
+    )
+
+    def cell(v, fmt="{:.3f}"):
+        return "" if v is None else fmt.format(v)
+
     for name, r in summary["rows"].items():
         rec = "n/a" if r["recall"] is None else f"{r['recall']:.3f}"
-        l1 = "" if r["depth_l1_m"] is None else f"{r['depth_l1_m']:.3f}"
-        sp = "" if r["seconds_per_panorama"] is None else f"{r['seconds_per_panorama']:.3f}"
-        print(f"{name:24s} {rec:>7s} {r['candidates_per_panorama']:6.2f} {l1:>6s} {sp:>7s}")
+        print(
+            f"{name:24s} {rec:>7s} {r['candidates_per_panorama']:6.2f} "
+            f"{cell(r['depth_l1_m']):>6s} {cell(r.get('depth_l1_observed_m')):>6s} "
+            f"{cell(r.get('depth_l1_unobserved_m')):>6s} "
+            f"{cell(r.get('observed_pixel_fraction'), '{:.1%}'):>6s} "
+            f"{cell(r['seconds_per_panorama']):>7s}"
+        )
     print(f"wrote {args.out}")
     return 0
 
