@@ -7,6 +7,7 @@
 # Each (variant, seed) runs in SHARDS processes (every SHARDS-th episode); a finished shard
 # (its results.json) is kept, so running the script again continues. Variables [defaults]:
 #   RUNS [runs/pol_v2: the training runs, <variant>_s<seed>/policy.pt]  OUT [runs/eval_v2]
+#   FROM [runs; shipped: the shipped files assets/policy/v2/policy_<variant>_s<seed>.pt instead]
 #   VARIANTS ["single_view gt_lookahead"]  SEEDS ["0 1 2"]  SHARDS [2]  LIMIT [all episodes]
 #   INSTRUCTIONS [both]  HNR [assets/hnr/hnr_small_v3.pt]
 #   HNR_POLICY [gt_lookahead: hnr_lookahead runs the <HNR_POLICY>_s<seed> policy on HNR's
@@ -20,6 +21,7 @@
 #   run takes the same actions.
 # Example:
 #   VARIANTS=single_view SEEDS=0 LIMIT=60 bash scripts/eval_policies_v2.sh   # a quick look
+#   FROM=shipped VARIANTS=hnr_lookahead SEEDS=2 bash scripts/eval_policies_v2.sh   # no training
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -34,6 +36,8 @@ HNR=${HNR:-assets/hnr/hnr_small_v3.pt}
 HNR_POLICY=${HNR_POLICY:-gt_lookahead}
 TARGET=${TARGET:-soft}
 CANDIDATE_ONLY=${CANDIDATE_ONLY:-0}
+FROM=${FROM:-runs}
+case "$FROM" in runs) ;; shipped) ;; *) echo "FROM: expected runs or shipped, got $FROM" >&2; exit 2 ;; esac
 case "$TARGET" in soft) suffix="" tag="" ;; hard) suffix="_hard" tag=" hard" ;; *) echo "TARGET: expected soft or hard, got $TARGET" >&2; exit 2 ;; esac
 case "$CANDIDATE_ONLY" in 0) ;; 1) ;; *) echo "CANDIDATE_ONLY: expected 0 or 1, got $CANDIDATE_ONLY" >&2; exit 2 ;; esac
 EPISODES=assets/episodes_v2/val_unseen.json.gz
@@ -49,6 +53,7 @@ for seed in $SEEDS; do
     extra=()
     if [ "$variant" = hnr_lookahead ]; then trained=$HNR_POLICY; extra=(--hnr "$HNR"); fi
     policy="$RUNS/${trained}${suffix}_s$seed/policy.pt"
+    if [ "$FROM" = shipped ]; then policy="assets/policy/v2/policy_${trained}${suffix}_s$seed.pt"; fi
     name="$variant$suffix" label="$variant$tag"
     if [ "$CANDIDATE_ONLY" = 1 ]; then extra+=(--candidate-only); name+="_cand" label+=" cand"; fi
     if [ ! -f "$policy" ]; then
