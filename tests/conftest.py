@@ -25,6 +25,14 @@ def _taichi_cpu():
     yield
 
 
+@pytest.fixture(scope="module")
+def pretrain_encoder():
+    """The random-weight CLIP encoder of the HNR pre-training tests."""
+    from hnr_taichi.pretrain import build_clip_encoder
+
+    return build_clip_encoder("random", seed=0)
+
+
 @pytest.fixture
 def free_port() -> int:
     """A free TCP port on 127.0.0.1 (the rendezvous of a two-process DDP test)."""

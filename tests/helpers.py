@@ -195,6 +195,13 @@ TINY_PRETRAIN = dict(  # `PretrainConfig` settings of the HNR pretraining tests
 )
 
 
+def tiny_pretrain_cfg(tmp_path: Path, name: str, **kw: Any) -> Any:
+    """A `PretrainConfig` of the tiny pre-training tests, run in ``tmp_path / name``."""
+    from hnr_taichi.pretrain import PretrainConfig
+
+    return PretrainConfig(run_dir=str(tmp_path / name), **{**TINY_PRETRAIN, **kw})
+
+
 def tiny_clip_data(cache_dir) -> DataConfig:
     """The CLIP training data of the CLIP training tests: one train and one held-out house."""
     from hnr_taichi.clip.train import DataConfig

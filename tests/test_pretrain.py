@@ -9,26 +9,24 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import TINY_PRETRAIN
+from helpers import TINY_PRETRAIN, tiny_pretrain_cfg
 
 from hnr_taichi import load_checkpoint
 from hnr_taichi.model import HNR
 from hnr_taichi.pretrain import (
     CHECKPOINT_NAME,
     PretrainConfig,
-    build_clip_encoder,
     export_model,
     pretrain,
 )
 
 
 @pytest.fixture(scope="module")
-def encoder():
-    return build_clip_encoder("random", seed=0)
+def encoder(pretrain_encoder):
+    return pretrain_encoder
 
 
-def _cfg(tmp_path: Path, name: str, **kw) -> PretrainConfig:
-    return PretrainConfig(run_dir=str(tmp_path / name), **{**TINY_PRETRAIN, **kw})
+_cfg = tiny_pretrain_cfg
 
 
 def _params(model: torch.nn.Module) -> dict[str, torch.Tensor]:

@@ -4,12 +4,11 @@ starts from another checkpoint's weights (``init``)."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from helpers import TINY_PRETRAIN
+from helpers import TINY_PRETRAIN, tiny_pretrain_cfg
 
 from hnr_taichi import load_checkpoint
 from hnr_taichi.model import HNR
@@ -18,19 +17,9 @@ from hnr_taichi.pretrain import (
     EpisodeSampler,
     HouseViews,
     PretrainConfig,
-    build_clip_encoder,
     export_model,
     pretrain,
 )
-
-
-@pytest.fixture(scope="module")
-def encoder():
-    return build_clip_encoder("random", seed=0)
-
-
-def _cfg(tmp_path: Path, name: str, **kw) -> PretrainConfig:
-    return PretrainConfig(run_dir=str(tmp_path / name), **{**TINY_PRETRAIN, **kw})
 
 
 def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
@@ -54,19 +43,21 @@ def test_config_errors_name_the_field(kw, match):
 
 
 @pytest.fixture(scope="module")
-def house(encoder):
+def house(pretrain_encoder):
     cfg = PretrainConfig(**{**TINY_PRETRAIN, "n_rooms": 3, "nodes_per_house": 16})
-    return HouseViews(2000, cfg, encoder)
+    return HouseViews(2000, cfg, pretrain_encoder)
 
 
-def test_reachable_future_views_stand_anywhere_reachable_in_the_distance_range(house, encoder):
+def test_reachable_future_views_stand_anywhere_reachable_in_the_distance_range(
+    house, pretrain_encoder
+):
     cfg = PretrainConfig(
         **{**TINY_PRETRAIN, "n_rooms": 3, "nodes_per_house": 16, "n_candidates": 4},
         future_views="reachable",
         future_min_distance=0.5,
         future_max_distance=6.0,
     )
-    sampler = EpisodeSampler(cfg, encoder, [2000], (0, 0))
+    sampler = EpisodeSampler(cfg, pretrain_encoder, [2000], (0, 0))
     grid = house.world.occupancy
     dists, hidden = [], 0
     for node in house.starts:
@@ -87,11 +78,11 @@ def test_reachable_future_views_stand_anywhere_reachable_in_the_distance_range(h
     assert hidden > 0
 
 
-def test_reachable_mode_walks_the_candidate_graph_and_renders_its_future_views(encoder):
+def test_reachable_mode_walks_the_candidate_graph_and_renders_its_future_views(pretrain_encoder):
     cfg = PretrainConfig(
         **{**TINY_PRETRAIN, "n_candidates": 3}, future_views="reachable", future_max_distance=5.0
     )
-    sampler = EpisodeSampler(cfg, encoder, [2000], (0, 0))
+    sampler = EpisodeSampler(cfg, pretrain_encoder, [2000], (0, 0))
     for _ in range(3):
         before = list(sampler.episode["path"]) if sampler.episode else None
         batch = sampler.next_batch()
@@ -107,38 +98,50 @@ def test_reachable_mode_walks_the_candidate_graph_and_renders_its_future_views(e
         assert ((d >= cfg.future_min_distance - 1e-4) & (d <= 5.0 + 1e-4)).all()
 
 
-def test_reachable_mode_resumes_exactly(tmp_path, encoder):
+def test_reachable_mode_resumes_exactly(tmp_path, pretrain_encoder):
     kw = dict(future_views="reachable")
-    full = pretrain(_cfg(tmp_path, "full", steps=4, **kw), encoder=encoder)
-    pretrain(_cfg(tmp_path, "half", steps=2, **kw), encoder=encoder)
-    resumed = pretrain(_cfg(tmp_path, "half", steps=4, resume=True, **kw), encoder=encoder)
+    full = pretrain(tiny_pretrain_cfg(tmp_path, "full", steps=4, **kw), encoder=pretrain_encoder)
+    pretrain(tiny_pretrain_cfg(tmp_path, "half", steps=2, **kw), encoder=pretrain_encoder)
+    resumed = pretrain(
+        tiny_pretrain_cfg(tmp_path, "half", steps=4, resume=True, **kw), encoder=pretrain_encoder
+    )
     assert _same_weights(full.model, resumed.model)
-    other = pretrain(_cfg(tmp_path, "cands", steps=4), encoder=encoder)
+    other = pretrain(tiny_pretrain_cfg(tmp_path, "cands", steps=4), encoder=pretrain_encoder)
     assert not _same_weights(full.model, other.model)  # the setting changes what is trained
 
 
-def test_init_starts_from_the_checkpoint_s_weights_and_records_it(tmp_path, encoder):
-    first = pretrain(_cfg(tmp_path, "first", steps=2), encoder=encoder)
+def test_init_starts_from_the_checkpoint_s_weights_and_records_it(tmp_path, pretrain_encoder):
+    first = pretrain(tiny_pretrain_cfg(tmp_path, "first", steps=2), encoder=pretrain_encoder)
     small = export_model(tmp_path / "first" / CHECKPOINT_NAME, tmp_path / "first.pt")
-    start = pretrain(_cfg(tmp_path, "start", steps=0, init=str(small)), encoder=encoder)
+    start = pretrain(
+        tiny_pretrain_cfg(tmp_path, "start", steps=0, init=str(small)), encoder=pretrain_encoder
+    )
     assert _same_weights(start.model, first.model)
     assert not _same_weights(start.model, HNR(first.model.cfg))
     extra = load_checkpoint(tmp_path / "start" / CHECKPOINT_NAME).extra
     assert extra["init"] == str(small) and extra["init_step"] == 2
     assert len(extra["init_sha256"]) == 64
-    more = pretrain(_cfg(tmp_path, "more", steps=2, init=str(small)), encoder=encoder)
+    more = pretrain(
+        tiny_pretrain_cfg(tmp_path, "more", steps=2, init=str(small)), encoder=pretrain_encoder
+    )
     assert not _same_weights(more.model, first.model)  # and trains on from there
 
 
-def test_init_of_another_model_or_clip_is_refused_naming_both(tmp_path, encoder):
-    pretrain(_cfg(tmp_path, "first", steps=0), encoder=encoder)
+def test_init_of_another_model_or_clip_is_refused_naming_both(tmp_path, pretrain_encoder):
+    pretrain(tiny_pretrain_cfg(tmp_path, "first", steps=0), encoder=pretrain_encoder)
     ckpt = tmp_path / "first" / CHECKPOINT_NAME
     with pytest.raises(ValueError, match="init: .*another model config"):
-        pretrain(_cfg(tmp_path, "k2", steps=0, init=str(ckpt), k_neighbors=2), encoder=encoder)
+        pretrain(
+            tiny_pretrain_cfg(tmp_path, "k2", steps=0, init=str(ckpt), k_neighbors=2),
+            encoder=pretrain_encoder,
+        )
     other = export_model(ckpt, tmp_path / "other_clip.pt", clip_sha256="ab" * 32)
     with pytest.raises(ValueError, match=r"init: .*SHA-256 abab.*this run's clip 'random'"):
-        pretrain(_cfg(tmp_path, "clip", steps=0, init=str(other)), encoder=encoder)
+        pretrain(
+            tiny_pretrain_cfg(tmp_path, "clip", steps=0, init=str(other)), encoder=pretrain_encoder
+        )
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         pretrain(
-            _cfg(tmp_path, "gone", steps=0, init=str(tmp_path / "missing.pt")), encoder=encoder
+            tiny_pretrain_cfg(tmp_path, "gone", steps=0, init=str(tmp_path / "missing.pt")),
+            encoder=pretrain_encoder,
         )
