@@ -10,11 +10,12 @@
 #   VARIANTS ["single_view gt_lookahead"]  SEEDS ["0 1 2"]  ITERATIONS [1250]
 #   BATCH [8 per rank: 16 episodes per iteration, 20,000 episodes in 1,250 iterations]
 #   NPROC [2]  HNR [assets/hnr/hnr_small_v3.pt, for VARIANTS containing hnr_lookahead]
-#   TARGET [soft; hard: the hard-target ablation, runs named <variant>_hard_s<seed>]
+#   TARGET [soft; hard: the hard-target ablation, runs named <variant>_hard_s<seed>; lookahead
+#     variants only: without lookahead nodes the hard target is the soft one, the same loss]
 # Example:
 #   bash scripts/train_policies_v2.sh                      # everything, in order
 #   VARIANTS=single_view SEEDS=0 bash scripts/train_policies_v2.sh
-#   VARIANTS=single_view SEEDS=0 TARGET=hard bash scripts/train_policies_v2.sh   # the ablation
+#   VARIANTS=gt_lookahead SEEDS=0 TARGET=hard bash scripts/train_policies_v2.sh   # the ablation
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -29,6 +30,10 @@ NPROC=${NPROC:-2}
 HNR=${HNR:-assets/hnr/hnr_small_v3.pt}
 TARGET=${TARGET:-soft}
 case "$TARGET" in soft) suffix="" ;; hard) suffix="_hard" ;; *) echo "TARGET: expected soft or hard, got $TARGET" >&2; exit 2 ;; esac
+if [ "$TARGET" = hard ] && [[ " $VARIANTS " == *" single_view "* ]]; then
+  echo "TARGET=hard: expected lookahead VARIANTS (gt_lookahead, hnr_lookahead); for single_view the hard target is the soft one (no lookahead nodes: the same loss)" >&2
+  exit 2
+fi
 CLIP=assets/clip/synthetic_clip_v2.pt
 export OMP_NUM_THREADS=1
 

@@ -264,6 +264,48 @@ def test_training_steps_reduce_the_loss_and_reach_every_module():
     assert int(out.branch_logits.argmax()) == 4  # candidate 3 (nearest the goal)
 
 
+def test_hard_target_is_the_soft_target_without_lookahead_nodes():
+    """Without lookahead nodes (single-view) the unvisited nodes are the candidates and a
+    branch's score is its candidate's, so both targets give the same loss and gradient (the
+    hard-target ablation only exists for the lookahead variants); with a lookahead node
+    nearest the goal they differ."""
+    model = PolicyModel(CFG)
+    g = torch.Generator().manual_seed(5)
+    text = torch.randn(1, 8, CFG.text_dim, generator=g)
+    tmask = torch.ones(1, 8, dtype=torch.bool)
+    instruction = model.encode_instruction(text, tmask)
+
+    def losses(kinds, parent, goal):
+        n = len(kinds)
+        views = torch.randn(n, 12, CFG.view_dim, generator=g)
+        angles = torch.arange(12.0)[None].expand(n, 12) * math.radians(30)
+        feats = model.encode_views(views, torch.ones(n, 12, dtype=torch.bool), angles)
+        pos = torch.randn(n, 3, generator=g)
+        sample = GraphSample(
+            feats,
+            kinds,
+            relative_position_features(pos, pos[0], 0.0),
+            torch.cdist(pos, pos),
+            parent,
+        )
+        batch = collate_graphs([sample])
+        out = model(instruction, tmask, batch)
+        soft = soft_target_loss(
+            out.branch_logits, nearest_candidate_target(goal, batch.kinds, batch.mask)
+        )
+        hard = hard_target_loss(out.logits, nearest_unvisited_target(goal, batch.kinds, batch.mask))
+        return soft, hard
+
+    for _ in range(5):  # maps of visited nodes and candidates, the frontier of earlier steps too
+        kinds = torch.tensor([V, V, C, C, C, C])
+        goal = torch.rand(1, 6, generator=g) * 8.0
+        soft, hard = losses(kinds, torch.full((6,), -1), goal)
+        torch.testing.assert_close(soft, hard)
+    kinds = torch.tensor([V, C, C, L])
+    soft, hard = losses(kinds, torch.tensor([-1, -1, -1, 1]), torch.tensor([[3.0, 2.0, 2.5, 0.5]]))
+    assert not torch.isclose(soft, hard)
+
+
 def test_instruction_and_panorama_encoders_validate():
     model = _model()
     with pytest.raises(ValueError, match="max_instruction_tokens"):
