@@ -252,13 +252,15 @@ def test_lookahead_depth_evaluation_rows(world, clip):
     )
     assert 0.0 < frac < 1.0 and obs >= 0 and unobs >= 0
     assert "depth_l1_observed_m" not in out["rows"]["real"]
-    kw = dict(observed=1, resolutions=[4], upsample=32, view_resolution=56)
+    # 12 does not divide the 56 px views: the split takes the error's own reference depth
+    kw = dict(observed=1, resolutions=[4, 12], upsample=32, view_resolution=56)
     for radius, expect in ((1e3, 1.0), (1e-4, 0.0)):  # every pixel near a feature / none
         run = evaluate_lookahead_depth(
             eps, lambda ep: world, clip, hnr, wp, coverage_radius=radius, **kw
         )
         r = run["rows"]["rgbd_4"]
         assert r["observed_pixel_fraction"] == pytest.approx(expect, abs=0.02)
+        assert run["rows"]["rgbd_12"]["observed_pixel_fraction"] == pytest.approx(expect, abs=0.02)
         assert r["depth_l1_m"] == row["depth_l1_m"]  # the split does not change the error
     assert run["coverage_radius_m"] == 1e-4
     with pytest.raises(ValueError, match="coverage_radius"):

@@ -91,7 +91,9 @@ def evaluate_lookahead_depth(
         err = (depth - ref).abs()
         errors.setdefault(name, []).append(float(err[valid].mean()))
         r, c = depth.shape[-2:]
-        near, _ = observed_cells(cloud, real[0], poses, (int(r), int(c)), coverage_radius)
+        # the surface points of the reference depth at this resolution (area-averaged, as the
+        # error is measured; any resolution, not only divisors of the view's side)
+        near, _ = observed_cells(cloud, ref[0], poses, (int(r), int(c)), coverage_radius)
         near = near.reshape(valid.shape) & valid
         far = valid & ~near
         acc = split.setdefault(name, [0.0, 0.0, 0.0, 0.0])
