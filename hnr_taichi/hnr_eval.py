@@ -361,7 +361,7 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
                 f"{other_extra.get('clip_sha256')}, checkpoint {cfg.checkpoint!r} the one with "
                 f"{extra.get('clip_sha256')}"
             )
-        variants[name] = other.eval()
+        variants[name] = other
         compared.append(name)
 
     rng = np.random.default_rng([cfg.seed, 31])
@@ -440,13 +440,14 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
                 cloud, torch.from_numpy(real.depth), fposes, (gh, gw), cfg.coverage_radius
             )
             for i, b in enumerate(bins):
+                near_cos = _cos(all_emb[nearest[i]], target[i])
                 cover_acc.add("observed_fraction", b, observed[i : i + 1])
                 group = coverage_group(float(observed[i]))
                 cover_view_acc.add(f"hnr {group}", b, _cos(preds["hnr"].views[i], target[i]))
                 for name in compared:
                     cover_view_acc.add(f"{name} {group}", b, _cos(preds[name].views[i], target[i]))
-                cover_view_acc.add(f"nearest_view {group}", b, _cos(all_emb[nearest[i]], target[i]))
-                view_acc.add("nearest_view", b, _cos(all_emb[nearest[i]], target[i]))
+                cover_view_acc.add(f"nearest_view {group}", b, near_cos)
+                view_acc.add("nearest_view", b, near_cos)
                 region_acc.add("nearest_view", b, _cos(near_crops[i], crops[i]))
                 if mean_view is not None:
                     view_acc.add("mean_embedding", b, _cos(mean_view, target[i]))
@@ -458,7 +459,7 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
                     "bin": b,
                     "distance_m": float(np.linalg.norm(pos[i, :2] - agent[:2])),
                     "observed_fraction": float(observed[i]),
-                    "view": {"nearest_view": float(_cos(all_emb[nearest[i]], target[i]))},
+                    "view": {"nearest_view": float(near_cos)},
                     "region": {},
                 }
                 for name, out in preds.items():

@@ -373,7 +373,7 @@ def pretrain(
     sampler = EpisodeSampler(cfg, encoder, seeds, (cfg.seed, rank))
     torch.manual_seed(cfg.seed * 1000 + rank)  # dropout
     step = 0
-    init_info = _init_provenance(cfg, model.cfg)
+    init_info, init_weights = _load_init(cfg, model.cfg)
     if resume_checkpoint(ckpt_path, cfg.resume) is not None:
         ckpt = load_checkpoint(ckpt_path, expected_model="hnr")
         saved_cfg = HNRConfig.from_dict(dict(ckpt.config))
@@ -394,8 +394,8 @@ def pretrain(
         sampler.load_state_dict(mine["sampler"])
         torch.set_rng_state(mine["torch_rng"])
         logger.info("resumed from %s at step %d", ckpt_path, step)
-    elif cfg.init is not None:
-        model.load_state_dict(load_checkpoint(cfg.init, expected_model="hnr").state["model"])
+    elif init_weights is not None:
+        model.load_state_dict(init_weights)
         logger.info("weights from %s", cfg.init)
     if rank == 0:
         write_run_files(
@@ -516,16 +516,19 @@ def pretrain(
     )
 
 
-def _init_provenance(cfg: PretrainConfig, model_cfg: HNRConfig) -> dict[str, Any]:
-    """Check that ``cfg.init`` (if any) fits this run and return its provenance for the
-    checkpoints: ``{"init": path, "init_sha256": ..., "init_step": ...}`` (``{}`` without).
+def _load_init(
+    cfg: PretrainConfig, model_cfg: HNRConfig
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Read ``cfg.init`` (if any), check that it fits this run and return its provenance for
+    the checkpoints, ``{"init": path, "init_sha256": ..., "init_step": ...}``, and its model
+    weights (``({}, None)`` without).
 
     Raises:
         ValueError: the init checkpoint has another model config, or was trained against
             another CLIP file than ``cfg.clip`` (both named).
     """
     if cfg.init is None:
-        return {}
+        return {}, None
     ckpt = load_checkpoint(cfg.init, expected_model="hnr")
     try:
         saved = HNRConfig.from_dict(dict(ckpt.config))
@@ -542,11 +545,12 @@ def _init_provenance(cfg: PretrainConfig, model_cfg: HNRConfig) -> dict[str, Any
             f"init: {cfg.init!r} was trained against the CLIP file with SHA-256 {theirs}, "
             f"this run's clip {cfg.clip!r} has {ours}"
         )
-    return {
+    info = {
         "init": str(cfg.init),
         "init_sha256": file_sha256(cfg.init),
         "init_step": int(ckpt.state.get("step", 0)),
     }
+    return info, ckpt.state["model"]
 
 
 def clip_file_sha256(spec: str) -> str | None:

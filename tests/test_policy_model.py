@@ -221,6 +221,15 @@ def test_targets_and_losses():
         soft_target_loss(logits, target[:, :3])
 
 
+def _one_map(feats, kinds, pos, parent):
+    """The batch of one map: its nodes' view features, kinds, positions and parents, the
+    agent at node 0."""
+    sample = GraphSample(
+        feats, kinds, relative_position_features(pos, pos[0], 0.0), torch.cdist(pos, pos), parent
+    )
+    return collate_graphs([sample])
+
+
 def test_training_steps_reduce_the_loss_and_reach_every_module():
     torch.manual_seed(0)
     model = PolicyModel(CFG)
@@ -238,15 +247,7 @@ def test_training_steps_reduce_the_loss_and_reach_every_module():
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(15):
-        feats = model.encode_views(views, view_mask, angles)
-        sample = GraphSample(
-            feats,
-            kinds,
-            relative_position_features(pos, pos[0], 0.0),
-            torch.cdist(pos, pos),
-            parent,
-        )
-        batch = collate_graphs([sample])
+        batch = _one_map(model.encode_views(views, view_mask, angles), kinds, pos, parent)
         out = model(model.encode_instruction(text, tmask), tmask, batch)
         target = nearest_candidate_target(goal, batch.kinds, batch.mask)
         loss = soft_target_loss(out.branch_logits, target) + hard_target_loss(
@@ -266,7 +267,7 @@ def test_training_steps_reduce_the_loss_and_reach_every_module():
 
 def test_hard_target_is_the_soft_target_without_lookahead_nodes():
     """Without lookahead nodes (single-view) the unvisited nodes are the candidates and a
-    branch's score is its candidate's, so both targets give the same loss and gradient (the
+    branch's score is its candidate's, so both targets give the same loss (the
     hard-target ablation only exists for the lookahead variants); with a lookahead node
     nearest the goal they differ."""
     model = PolicyModel(CFG)
@@ -280,15 +281,7 @@ def test_hard_target_is_the_soft_target_without_lookahead_nodes():
         views = torch.randn(n, 12, CFG.view_dim, generator=g)
         angles = torch.arange(12.0)[None].expand(n, 12) * math.radians(30)
         feats = model.encode_views(views, torch.ones(n, 12, dtype=torch.bool), angles)
-        pos = torch.randn(n, 3, generator=g)
-        sample = GraphSample(
-            feats,
-            kinds,
-            relative_position_features(pos, pos[0], 0.0),
-            torch.cdist(pos, pos),
-            parent,
-        )
-        batch = collate_graphs([sample])
+        batch = _one_map(feats, kinds, torch.randn(n, 3, generator=g), parent)
         out = model(instruction, tmask, batch)
         soft = soft_target_loss(
             out.branch_logits, nearest_candidate_target(goal, batch.kinds, batch.mask)

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hnr_taichi import geometry
+from hnr_taichi import checks, geometry
 
 __all__ = ["evaluate_lookahead_depth"]
 
@@ -64,8 +64,7 @@ def evaluate_lookahead_depth(
 
     if observed < 1:
         raise ValueError(f"observed: expected an int >= 1, got {observed!r}")
-    if not (isinstance(coverage_radius, (int, float)) and 0 < coverage_radius < math.inf):
-        raise ValueError(f"coverage_radius: expected metres > 0, got {coverage_radius!r}")
+    checks.number("coverage_radius", coverage_radius, above=0, wrong_type=ValueError)
     side = AgentConfig().rgb_points_per_side
     hits: dict[str, list[int]] = {}
     errors: dict[str, list[float]] = {}
