@@ -24,10 +24,9 @@ HOUSES=${HOUSES:-6}
 ARMS=${ARMS:-no_pos k6}
 CLIP=assets/clip/synthetic_clip_v2.pt
 BASE=assets/hnr/hnr_small_v3.pt
-export OMP_NUM_THREADS=1
 mkdir -p "$OUT"
-
-log() { echo "[$(date -u +%H:%M:%S)] $*"; }
+# shellcheck source=scripts/hnr_v3_recipe.sh
+source scripts/hnr_v3_recipe.sh
 
 evalargs=()
 names=()
@@ -38,17 +37,7 @@ for arm in $ARMS; do
     *) echo "ARMS: expected no_pos and/or k6, got $arm" >&2; exit 2 ;;
   esac
   run="$OUT/$arm"
-  resume=()
-  if [ -f "$run/checkpoint.pt" ]; then resume=(--resume); fi
-  log "hnr-pretrain ${extra[*]}, $STEPS steps from scratch -> $run"
-  "$BIN/torchrun" --standalone --nproc-per-node "$NPROC" -m hnr_taichi.cli.pretrain \
-    --run-dir "$run" --clip "$CLIP" --model small --train-seed 2000 --n-houses 80 \
-    --n-rooms 4 --nodes-per-house 32 --densest-per-ray 16 --steps "$STEPS" --lr 3e-4 \
-    --threads 1 --log-every 20 --checkpoint-every 100 --no-progress "${extra[@]}" "${resume[@]}"
-  "$BIN/python" -c "import sys
-from hnr_taichi.pretrain import clip_file_sha256, export_model
-export_model(sys.argv[1], sys.argv[2], clip_sha256=clip_file_sha256(sys.argv[3]))" \
-    "$run/checkpoint.pt" "$run/model.pt" "$CLIP"
+  hnr_v3_train "$run" "$STEPS" "${extra[@]}"
   # hnr-eval pairs --no-pos-checkpoint with v3 itself (comparisons["no_pos_embedding"]); the
   # K = 6 model gets its row in the K table and its pairing through --compare
   case "$arm" in

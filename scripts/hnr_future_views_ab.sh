@@ -23,27 +23,15 @@ HOUSES=${HOUSES:-12}
 MODES=${MODES:-candidates reachable}
 CLIP=assets/clip/synthetic_clip_v2.pt
 INIT=assets/hnr/hnr_small_v3.pt
-export OMP_NUM_THREADS=1
 mkdir -p "$OUT"
-
-log() { echo "[$(date -u +%H:%M:%S)] $*"; }
+# shellcheck source=scripts/hnr_v3_recipe.sh
+source scripts/hnr_v3_recipe.sh
 
 compare=()
 for mode in $MODES; do
   case "$mode" in candidates | reachable) ;; *) echo "MODES: expected candidates and/or reachable, got $mode" >&2; exit 2 ;; esac
   run="$OUT/$mode"
-  resume=()
-  if [ -f "$run/checkpoint.pt" ]; then resume=(--resume); fi
-  log "hnr-pretrain --future-views $mode, $STEPS steps from $INIT -> $run"
-  "$BIN/torchrun" --standalone --nproc-per-node "$NPROC" -m hnr_taichi.cli.pretrain \
-    --run-dir "$run" --clip "$CLIP" --model small --train-seed 2000 --n-houses 80 \
-    --n-rooms 4 --nodes-per-house 32 --densest-per-ray 16 --steps "$STEPS" --lr 3e-4 \
-    --seed 1 --threads 1 --log-every 20 --checkpoint-every 100 --no-progress \
-    --init "$INIT" --future-views "$mode" "${resume[@]}"
-  "$BIN/python" -c "import sys
-from hnr_taichi.pretrain import clip_file_sha256, export_model
-export_model(sys.argv[1], sys.argv[2], clip_sha256=clip_file_sha256(sys.argv[3]))" \
-    "$run/checkpoint.pt" "$run/model.pt" "$CLIP"
+  hnr_v3_train "$run" "$STEPS" --seed 1 --init "$INIT" --future-views "$mode"
   compare+=("$mode=$run/model.pt")
 done
 
