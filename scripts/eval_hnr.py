@@ -1,6 +1,6 @@
 """Evaluate HNR's future-view predictions on held-out houses; a shim over hnr_taichi.cli.eval_hnr.
 
-python scripts/eval_hnr.py --checkpoint assets/hnr/hnr_small_v3.pt --out runs/hnr_eval
+python scripts/eval_hnr.py --checkpoint assets/hnr/hnr_small_v4.pt --out runs/hnr_eval
 """
 
 from hnr_taichi.cli.eval_hnr import main

@@ -9,12 +9,15 @@
 #   RUNS [runs/pol_v2: the training runs, <variant>_s<seed>/policy.pt]  OUT [runs/eval_v2]
 #   FROM [runs; shipped: the shipped files assets/policy/v2/policy_<variant>_s<seed>.pt instead]
 #   VARIANTS ["single_view gt_lookahead"]  SEEDS ["0 1 2"]  SHARDS [2]  LIMIT [all episodes]
-#   INSTRUCTIONS [both]  HNR [assets/hnr/hnr_small_v3.pt]
+#   INSTRUCTIONS [both]  HNR [assets/hnr/hnr_small_v4.pt, the default; the README's tables:
+#   assets/hnr/hnr_small_v3.pt]
 #   HNR_POLICY [gt_lookahead: hnr_lookahead runs the <HNR_POLICY>_s<seed> policy on HNR's
 #   predicted features]
 #   TARGET [soft; hard: the hard-target policies <variant>_hard_s<seed>]
 #   CANDIDATE_ONLY [0; 1: candidate scores only, no path-branch max over lookahead nodes]
-#   Rows are labelled "<variant>[ hard][ cand] s<seed>", folders <variant>[_hard][_cand]_s<seed>_<shard>.
+#   TAG [none; a word such as hnr4 that tells this run's rows from others, e.g. another HNR]
+#   Rows are labelled "<variant>[ hard][ cand][ TAG] s<seed>", folders
+#   <variant>[_hard][_cand][_TAG]_s<seed>_<shard>.
 #   The lookahead rows' notes (results.md) also count the decisions at which the path-branch
 #   max and the candidate-only rule would choose differently, and the margin of the best
 #   lookahead node's score over its candidate's: where they never differ, the candidate-only
@@ -32,10 +35,12 @@ SEEDS=${SEEDS:-0 1 2}
 SHARDS=${SHARDS:-2}
 LIMIT=${LIMIT:-}
 INSTRUCTIONS=${INSTRUCTIONS:-both}
-HNR=${HNR:-assets/hnr/hnr_small_v3.pt}
+HNR=${HNR:-assets/hnr/hnr_small_v4.pt}
 HNR_POLICY=${HNR_POLICY:-gt_lookahead}
 TARGET=${TARGET:-soft}
 CANDIDATE_ONLY=${CANDIDATE_ONLY:-0}
+TAG=${TAG:-}
+case "$TAG" in *[!A-Za-z0-9]*) echo "TAG: expected letters and digits only, got $TAG" >&2; exit 2 ;; esac
 FROM=${FROM:-runs}
 case "$FROM" in runs) ;; shipped) ;; *) echo "FROM: expected runs or shipped, got $FROM" >&2; exit 2 ;; esac
 case "$TARGET" in soft) suffix="" tag="" ;; hard) suffix="_hard" tag=" hard" ;; *) echo "TARGET: expected soft or hard, got $TARGET" >&2; exit 2 ;; esac
@@ -56,6 +61,7 @@ for seed in $SEEDS; do
     if [ "$FROM" = shipped ]; then policy="assets/policy/v2/policy_${trained}${suffix}_s$seed.pt"; fi
     name="$variant$suffix" label="$variant$tag"
     if [ "$CANDIDATE_ONLY" = 1 ]; then extra+=(--candidate-only); name+="_cand" label+=" cand"; fi
+    if [ -n "$TAG" ]; then name+="_$TAG" label+=" $TAG"; fi
     if [ ! -f "$policy" ]; then
       log "skipping $variant seed $seed: $policy not found (train it first)"
       continue

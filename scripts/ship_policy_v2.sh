@@ -8,7 +8,8 @@
 # Variables [defaults]: VARIANT (single_view, gt_lookahead or hnr_lookahead: the last ships
 # only its evaluation, its policy being gt_lookahead's)  SEED  TARGET [soft; hard]
 #   RUNS [runs/pol_v2]  EVALS ["runs/eval_v2 runs/eval_v2_gtswap runs/eval_v2_hnrswap"]
-#   DEST [assets/policy/v2]
+#   DEST [assets/policy/v2]  TAG [none; the TAG of an evaluation run (eval_policies_v2.sh),
+#   shipped as eval/<variant>[_hard]_<TAG>_s<seed>; hnr_lookahead only]
 # Example:
 #   VARIANT=gt_lookahead SEED=2 bash scripts/ship_policy_v2.sh
 set -euo pipefail
@@ -22,7 +23,13 @@ EVALS=${EVALS:-runs/eval_v2 runs/eval_v2_gtswap runs/eval_v2_hnrswap}
 DEST=${DEST:-assets/policy/v2}
 case "$VARIANT" in single_view | gt_lookahead | hnr_lookahead) ;; *) echo "VARIANT: expected single_view, gt_lookahead or hnr_lookahead, got $VARIANT" >&2; exit 2 ;; esac
 case "$TARGET" in soft) suffix="" ;; hard) suffix="_hard" ;; *) echo "TARGET: expected soft or hard, got $TARGET" >&2; exit 2 ;; esac
-name="${VARIANT}${suffix}_s$SEED"
+TAG=${TAG:-}
+case "$TAG" in *[!A-Za-z0-9]*) echo "TAG: expected letters and digits only, got $TAG" >&2; exit 2 ;; esac
+if [ -n "$TAG" ] && [ "$VARIANT" != hnr_lookahead ]; then
+  echo "TAG: only for VARIANT=hnr_lookahead (the other variants ship their policy), got VARIANT=$VARIANT" >&2
+  exit 2
+fi
+name="${VARIANT}${suffix}${TAG:+_$TAG}_s$SEED"
 
 if [ "$VARIANT" != hnr_lookahead ]; then
   run="$RUNS/$name"

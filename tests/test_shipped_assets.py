@@ -48,6 +48,24 @@ def test_shipped_hnr_v3_belongs_to_clip_v2_and_differs_only_as_its_note_says(mai
     assert diff == {"densest_per_ray": 16}
 
 
+def test_shipped_hnr_v4_continues_v3_on_reachable_views(main_config):
+    """hnr_small_v4.pt: v3's config and CLIP, two stages of 1,500 steps on reachable future
+    views (stage 2 from stage 1, stage 1 from v3), the chain recorded by SHA-256."""
+    import json
+
+    v4 = load_checkpoint(HNR_DIR / "hnr_small_v4.pt", expected_model="hnr")
+    v3 = load_checkpoint(HNR_DIR / "hnr_small_v3.pt", expected_model="hnr")
+    assert v4.config == v3.config
+    assert v4.extra["clip_sha256"] == v3.extra["clip_sha256"]
+    stage1 = json.loads((HNR_DIR / "v4" / "stage1.config.json").read_text())["pretrain"]
+    stage2 = json.loads((HNR_DIR / "v4" / "stage2.config.json").read_text())["pretrain"]
+    assert stage1["init"] == "assets/hnr/hnr_small_v3.pt" and stage1["lr"] == 3e-4
+    assert stage2["lr"] == 1e-4 and stage1["future_views"] == stage2["future_views"] == "reachable"
+    assert v4.extra["pretrain_config"] == stage2 and v4.state["step"] == stage2["steps"] == 1500
+    # stage 1 itself is not shipped: v4 records its SHA-256 and step
+    assert len(v4.extra["init_sha256"]) == 64 and v4.extra["init_step"] == 1500
+
+
 @pytest.mark.parametrize("variant", ["single_view", "gt_lookahead", "hnr_lookahead"])
 def test_default_policies_load_with_their_clip_and_hnr_without_notes_on_settings(variant):
     """vln-navigate's and vln-eval's defaults: the policies at scale, CLIP version 2 (the one

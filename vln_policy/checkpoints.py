@@ -45,7 +45,7 @@ __all__ = [
 
 ASSETS = assets_dir()  # $HNR_TAICHI_ASSETS, the checkout or the installed copy
 DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip_v2.pt"
-DEFAULT_HNR = ASSETS / "hnr" / "hnr_small_v3.pt"  # trained on DEFAULT_CLIP's features
+DEFAULT_HNR = ASSETS / "hnr" / "hnr_small_v4.pt"  # trained on DEFAULT_CLIP's features
 
 FALLBACK_MAX_DECISIONS = 15  # decision budget of a policy that records none (or a random one)
 

@@ -154,7 +154,7 @@ class DecisionBench(BenchOptions):
 
     out: Path = Path("outputs/bench_decision.json")  # the JSON report (written atomically)
     repeats: int = 5  # timed decisions per row
-    checkpoint: Path | None = None  # HNR checkpoint (None: the shipped assets/hnr/hnr_small_v3.pt)
+    checkpoint: Path | None = None  # HNR checkpoint (None: the shipped assets/hnr/hnr_small_v4.pt)
     clip: str | None = None  # CLIP weights (a load_clip spec; None: the checkpoint's own CLIP)
     waypoints: Path | None = None  # waypoint predictor (None: assets/policy/waypoints.pt)
     house_seed: int = 5000  # held-out house seed
@@ -219,7 +219,7 @@ def run(cfg: DecisionBench, argv: Sequence[str] = ()) -> int:
     ht.init("cpu")
     from hnr_taichi.world import assets_dir
 
-    ckpt = cfg.checkpoint or assets_dir() / "hnr" / "hnr_small_v3.pt"
+    ckpt = cfg.checkpoint or assets_dir() / "hnr" / "hnr_small_v4.pt"
     clip = cfg.clip or _recorded_clip(ckpt)
     wp_path = cfg.waypoints or assets_dir() / "policy" / "waypoints.pt"
     try:

@@ -27,7 +27,7 @@ Writes ``eval.json`` and ``eval.png`` (matplotlib) in ``--out``.
 
 Example::
 
-    hnr-eval --checkpoint assets/hnr/hnr_small_v3.pt --n-houses 3 --out runs/hnr_eval
+    hnr-eval --checkpoint assets/hnr/hnr_small_v4.pt --n-houses 3 --out runs/hnr_eval
 """
 
 # The evaluation itself (EvalConfig, evaluate, adapt_k, plot_png) is hnr_taichi.hnr_eval; this

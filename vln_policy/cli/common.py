@@ -85,7 +85,7 @@ class ModelOptions:
 
     policy: Path | None = None  # policy checkpoint (None: assets/policy/policy_<variant>.pt)
     waypoints: Path = DEFAULT_WAYPOINTS  # waypoint predictor (missing: the occupancy-grid oracle)
-    hnr: Path | None = None  # HNR checkpoint for hnr_lookahead (None: the policy's, else v3)
+    hnr: Path | None = None  # HNR checkpoint for hnr_lookahead (None: the policy's, else v4)
     clip: str | None = None  # CLIP weights spec (None: the one the policy was trained with)
     waypoint_source: WaypointSource = "auto"  # candidate source (auto: the predictor if it exists)
     max_decisions: int | None = None  # decisions per episode (None: the policy's, else 15)
