@@ -67,7 +67,7 @@ def test_episode_map_has_legend_labels_and_instruction(world, clip, episode, tmp
     for entry in (
         "start",
         "goal",
-        "success radius (3 m)",
+        "success radius (3 m; SR counts geodesic distance)",
         "reference path",
         "decision points (numbered)",
     ):

@@ -182,7 +182,12 @@ def _draw_navigation(
     handles = [
         legend_marker("start", "o", c["start"], mec="black"),
         legend_marker("goal", "*", c["goal"], 12, mec="black"),
-        legend_line(f"success radius ({success_distance:g} m)", c["goal"], ls="--", lw=1.4),
+        legend_line(
+            f"success radius ({success_distance:g} m; SR counts geodesic distance)",
+            c["goal"],
+            ls="--",
+            lw=1.4,
+        ),
         *handles,
     ]
     if trace is None and len(traj):
