@@ -26,10 +26,12 @@ import os
 import warnings
 from pathlib import Path
 
-__all__ = ["ASSETS_ENV", "ASSETS_PACKAGE", "assets_dir", "recorded_asset"]
+__all__ = ["ASSETS_ENV", "ASSETS_PACKAGE", "DEFAULT_HNR_FILE", "assets_dir", "recorded_asset"]
 
 ASSETS_ENV = "HNR_TAICHI_ASSETS"  # environment variable naming the assets folder
 ASSETS_PACKAGE = "hnr_taichi_assets"  # the assets folder's name as installed package data
+# the default HNR checkpoint (hnr-eval, hnr-bench decision, navigation), inside assets_dir()
+DEFAULT_HNR_FILE = "hnr/hnr_small_v4.pt"
 _DEPRECATED_ENV = "HNR_ASSETS"
 _CHECKOUT = Path(__file__).resolve().parents[1]  # the folder above the hnr_taichi package
 

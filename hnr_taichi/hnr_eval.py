@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from hnr_taichi import checks, geometry
-from hnr_taichi.assets import recorded_asset
+from hnr_taichi.assets import DEFAULT_HNR_FILE, recorded_asset
 from hnr_taichi.checkpoint import load_checkpoint
 from hnr_taichi.model import HNR, HNRConfig
 from hnr_taichi.provenance import git_revision, read_versions
@@ -55,7 +55,7 @@ _MIN_DIST = 0.25  # nearest sampled candidate, metres
 class EvalConfig:
     """Settings of ``hnr-eval``."""
 
-    checkpoint: str = "assets/hnr/hnr_small_v4.pt"  # HNR checkpoint (hnr_taichi.save_checkpoint)
+    checkpoint: str = f"assets/{DEFAULT_HNR_FILE}"  # HNR checkpoint (hnr_taichi.save_checkpoint)
     no_pos_checkpoint: str | None = None  # a model trained with use_pos_embedding=False
     k_checkpoints: tuple[str, ...] = ()  # "K=PATH" models trained with other K (e.g. 6=...)
     k_values: tuple[int, ...] = (1, 2, 4, 6)  # K nearest features at inference (ablation)

@@ -48,7 +48,7 @@ def test_shipped_hnr_v3_belongs_to_clip_v2_and_differs_only_as_its_note_says(mai
     assert diff == {"densest_per_ray": 16}
 
 
-def test_shipped_hnr_v4_continues_v3_on_reachable_views(main_config):
+def test_shipped_hnr_v4_continues_v3_on_reachable_views():
     """hnr_small_v4.pt: v3's config and CLIP, two stages of 1,500 steps on reachable future
     views (stage 2 from stage 1, stage 1 from v3), the chain recorded by SHA-256."""
     import json

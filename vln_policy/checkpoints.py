@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from hnr_taichi import checks
-from hnr_taichi.assets import assets_dir, recorded_asset
+from hnr_taichi.assets import DEFAULT_HNR_FILE, assets_dir, recorded_asset
 from hnr_taichi.checkpoint import load_checkpoint
 from vln_policy.agent import VARIANTS, AgentConfig, NavigationModels
 from vln_policy.model import POLICY_MODEL_NAME, PolicyConfig, PolicyModel
@@ -45,7 +45,7 @@ __all__ = [
 
 ASSETS = assets_dir()  # $HNR_TAICHI_ASSETS, the checkout or the installed copy
 DEFAULT_CLIP = ASSETS / "clip" / "synthetic_clip_v2.pt"
-DEFAULT_HNR = ASSETS / "hnr" / "hnr_small_v4.pt"  # trained on DEFAULT_CLIP's features
+DEFAULT_HNR = ASSETS / DEFAULT_HNR_FILE  # trained on DEFAULT_CLIP's features
 
 FALLBACK_MAX_DECISIONS = 15  # decision budget of a policy that records none (or a random one)
 

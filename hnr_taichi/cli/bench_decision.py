@@ -217,9 +217,10 @@ def run(cfg: DecisionBench, argv: Sequence[str] = ()) -> int:
     from hnr_taichi.model.timing import StageTimer
 
     ht.init("cpu")
+    from hnr_taichi.assets import DEFAULT_HNR_FILE
     from hnr_taichi.world import assets_dir
 
-    ckpt = cfg.checkpoint or assets_dir() / "hnr" / "hnr_small_v4.pt"
+    ckpt = cfg.checkpoint or assets_dir() / DEFAULT_HNR_FILE
     clip = cfg.clip or _recorded_clip(ckpt)
     wp_path = cfg.waypoints or assets_dir() / "policy" / "waypoints.pt"
     try:
