@@ -34,6 +34,14 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c "im
   echo "setup: .venv is up to date"
   exit 0
 fi
+# a fresh venv takes about 7.5 GB (torch and torchvision are a CUDA build on x86_64): say so
+# before pip fails half-way with "No space left on device"
+if ! .venv/bin/python -c "import torch" 2>/dev/null; then
+  free_kb=$(df -Pk .venv | awk 'NR==2 {print $4}')
+  if [ -n "$free_kb" ] && [ "$free_kb" -lt $((8 * 1024 * 1024)) ]; then
+    echo "setup: warning: $((free_kb / 1024)) MB free under $(pwd)/.venv; the install needs about 7,500 MB" >&2
+  fi
+fi
 .venv/bin/python -m pip install -q --upgrade pip
 # torch and torchvision first, pinned to the builds this kind of machine has on local disk
 # (an unpinned torch would download several GB); other machines get them from PyPI.
