@@ -159,3 +159,39 @@ def test_following_ground_truth_gives_perfect_metrics(world, split):
         assert m.spl > 0.9
         assert m.ndtw > 0.99
         np.testing.assert_allclose(env.trajectory_array()[-1], gt.locations_array[-1], atol=1e-9)
+
+
+def _detour_pair(world: World, rng: np.random.Generator):
+    """Two points under 2.5 m apart in a straight line whose geodesic, through a door, is over
+    3.5 m: the metrics must read the geodesic, not the straight line."""
+    for _ in range(20000):
+        a, b = world.sample_navigable_point(rng, 2)
+        line = float(np.linalg.norm(a[:2] - b[:2]))
+        if line < 2.5:
+            geo = world.geodesic_distance(a, b)
+            if 3.5 < geo < math.inf:
+                return a, b, line, geo
+    raise AssertionError("no pair with a detour in the test house")
+
+
+def test_metrics_use_the_geodesic_not_the_straight_line(world):
+    """NE, SR and OSR of an agent that stops at once 2.5 m (straight line) but over 3.5 m (by
+    the geodesic) from the goal: a failure. SPL of one that walks around: near 1 against the
+    geodesic, well under 1 against the straight line."""
+    rng = np.random.default_rng(11)
+    a, b, line, geo = _detour_pair(world, rng)
+    env = VLNEnv(world, _episode(world, a, b), EnvConfig(render=False))
+    env.reset()
+    _, done, info = env.step(Action.STOP)
+    m = info["metrics"]
+    assert done and m.ne == pytest.approx(geo) and m.ne > line + 1.0
+    assert m.sr == 0.0 and m.osr == 0.0 and m.spl == 0.0
+
+    env = VLNEnv(world, _episode(world, a, b, eid="2"), EnvConfig(render=False))
+    env.reset()
+    env.move_to(b)
+    _, done, info = env.step(Action.STOP)
+    m = info["metrics"]
+    assert done and m.sr == 1.0 and m.ne < 0.5
+    assert m.spl == pytest.approx(geo / max(geo, m.tl)) and m.spl > 0.75
+    assert line / m.tl < 0.7  # what a straight-line SPL would have given
