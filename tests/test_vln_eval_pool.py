@@ -377,3 +377,16 @@ def test_rule_comparison_is_summed_over_merged_shards(tmp_path):
     assert "chose differently at 12 of 48 decisions with lookahead nodes (25.0 %)" in md
     assert "in 24 of 120 branches (20.0 %)" in md
     assert "mean -1.50, largest -0.50 over the 60 branches with lookahead nodes" in md
+
+
+def test_merging_a_pooled_report_again_is_an_error_naming_its_rows(tmp_path, capsys):
+    pooled_dir = tmp_path / "pooled"
+    pooled_dir.mkdir()
+    rep = evaluation.merge_reports(_seed_runs(tmp_path), N_BOOT, pool_seeds=True)
+    evaluation.write_report(pooled_dir, rep, "eps.json.gz", N_BOOT)
+    with pytest.raises(ValueError, match=r"--merge: .*pooled over seeds \(.*sv \(seeds") as info:
+        evaluation.merge_reports([pooled_dir], N_BOOT)
+    assert "per-seed reports" in str(info.value) and "\n" not in str(info.value)
+    argv = ["--merge", str(pooled_dir), "--out", str(tmp_path / "again")]
+    assert evaluate.main(argv) != 0
+    assert "pooled over seeds" in capsys.readouterr().err

@@ -827,7 +827,8 @@ def merge_reports(
 
     Raises:
         FileNotFoundError: a folder without results.json.
-        ValueError: a results.json that is not vln-eval's, runs on different episode files, or
+        ValueError: a results.json that is not vln-eval's or holds pooled rows (a merged report
+            of ``--pool-seeds``: merge its sources instead), runs on different episode files, or
             shards of one configuration with different instruction swaps (the messages name
             ``--merge``); seed rows that cannot be pooled (`pool_seed_rows`).
     """
@@ -843,6 +844,12 @@ def merge_reports(
             rows.extend(dict(r, _shard=shard) for r in rep["configurations"])
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise ValueError(f"--merge: {path} is not a vln-eval results.json ({exc})") from exc
+        pooled = [r["name"] for r in rep["configurations"] if "pooled_from" in r]
+        if pooled:
+            raise ValueError(
+                f"--merge: {path} holds rows pooled over seeds ({', '.join(pooled)}); merge the "
+                "per-seed reports they were pooled from instead"
+            )
         sources.add(rep.get("episodes_file"))
         n_eps.add(rep.get("n_selected", rep.get("n_episodes")))
         notes.extend(rep.get("notes", []))
