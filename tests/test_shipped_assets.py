@@ -66,6 +66,24 @@ def test_shipped_hnr_v4_continues_v3_on_reachable_views():
     assert len(v4.extra["init_sha256"]) == 64 and v4.extra["init_step"] == 1500
 
 
+@pytest.mark.parametrize("name, flag", [("hnr_small_no_pos_v3.pt", {"use_pos_embedding": False})])
+def test_shipped_v3_ablations_differ_from_v3_only_in_their_flag(name, flag):
+    """The ablations at v3's scale: v3's recipe (CLIP version 2, 11,000 steps, 64,049 future
+    views) trained from scratch with one flag changed, its config shipped beside it."""
+    import json
+
+    v3 = load_checkpoint(HNR_DIR / "hnr_small_v3.pt", expected_model="hnr")
+    ckpt = load_checkpoint(HNR_DIR / "ablations" / name, expected_model="hnr")
+    assert ckpt.extra["clip_sha256"] == v3.extra["clip_sha256"]
+    assert ckpt.state["step"] == 11000
+    assert int(ckpt.state["stats"]["n_views"]) == int(v3.state["stats"]["n_views"])
+    diff = {k: v for k, v in ckpt.config.items() if v3.config.get(k) != v}
+    assert diff == flag
+    arm = name.removeprefix("hnr_small_").removesuffix("_v3.pt")
+    shipped = json.loads((HNR_DIR / "ablations" / "v3" / f"{arm}.config.json").read_text())
+    assert ckpt.extra["pretrain_config"] == shipped["pretrain"] and shipped["pretrain"]["init"] is None
+
+
 @pytest.mark.parametrize("variant", ["single_view", "gt_lookahead", "hnr_lookahead"])
 def test_default_policies_load_with_their_clip_and_hnr_without_notes_on_settings(variant):
     """vln-navigate's and vln-eval's defaults: the policies at scale, CLIP version 2 (the one
