@@ -81,7 +81,8 @@ def test_shipped_v3_ablations_differ_from_v3_only_in_their_flag(name, flag):
     assert diff == flag
     arm = name.removeprefix("hnr_small_").removesuffix("_v3.pt")
     shipped = json.loads((HNR_DIR / "ablations" / "v3" / f"{arm}.config.json").read_text())
-    assert ckpt.extra["pretrain_config"] == shipped["pretrain"] and shipped["pretrain"]["init"] is None
+    assert ckpt.extra["pretrain_config"] == shipped["pretrain"]
+    assert shipped["pretrain"]["init"] is None
 
 
 @pytest.mark.parametrize("variant", ["single_view", "gt_lookahead", "hnr_lookahead"])
