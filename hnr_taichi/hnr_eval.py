@@ -158,7 +158,9 @@ def adapt_k(model: HNR, k: int) -> HNR:
 
 
 def _load_model(path: str) -> tuple[HNR, Any]:
-    ckpt = load_checkpoint(path, expected_model="hnr")
+    """An HNR checkpoint by path; an ``assets/...`` path (the default) is found inside
+    `assets_dir` when it is not there from the working folder, as navigation finds it."""
+    ckpt = load_checkpoint(recorded_asset(path), expected_model="hnr")
     cfg = HNRConfig.from_dict(dict(ckpt.config))
     model = HNR(cfg)
     model.load_state_dict(ckpt.state["model"])

@@ -214,3 +214,20 @@ def test_compare_refuses_a_checkpoint_of_another_clip(tmp_path):
     cfg = EvalConfig(checkpoint=str(main_ckpt), compare=(f"x={other}",), **TINY)
     with pytest.raises(ValueError, match=r"compare: .*bbbb.*aaaa"):
         evaluate(cfg)
+
+
+def test_default_checkpoint_loads_outside_the_checkout(tmp_path, monkeypatch):
+    """hnr-eval's default ``assets/...`` checkpoint is found inside assets_dir() from any
+    working folder, as navigation and hnr-bench decision find theirs."""
+    from pathlib import Path
+
+    from hnr_taichi import load_checkpoint
+    from hnr_taichi.assets import DEFAULT_HNR_FILE, assets_dir
+    from hnr_taichi.hnr_eval import _load_model
+
+    monkeypatch.chdir(tmp_path)
+    spec = EvalConfig().checkpoint
+    assert not Path(spec).exists()  # relative to the checkout, not to this folder
+    model, ckpt = _load_model(spec)
+    reference = load_checkpoint(assets_dir() / DEFAULT_HNR_FILE, expected_model="hnr")
+    assert ckpt.config == reference.config and ckpt.state["step"] == reference.state["step"]

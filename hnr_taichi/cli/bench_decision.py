@@ -217,8 +217,7 @@ def run(cfg: DecisionBench, argv: Sequence[str] = ()) -> int:
     from hnr_taichi.model.timing import StageTimer
 
     ht.init("cpu")
-    from hnr_taichi.assets import DEFAULT_HNR_FILE
-    from hnr_taichi.world import assets_dir
+    from hnr_taichi.assets import DEFAULT_HNR_FILE, assets_dir
 
     ckpt = cfg.checkpoint or assets_dir() / DEFAULT_HNR_FILE
     clip = cfg.clip or _recorded_clip(ckpt)
