@@ -66,7 +66,13 @@ def test_shipped_hnr_v4_continues_v3_on_reachable_views():
     assert len(v4.extra["init_sha256"]) == 64 and v4.extra["init_step"] == 1500
 
 
-@pytest.mark.parametrize("name, flag", [("hnr_small_no_pos_v3.pt", {"use_pos_embedding": False})])
+@pytest.mark.parametrize(
+    "name, flag",
+    [
+        ("hnr_small_no_pos_v3.pt", {"use_pos_embedding": False}),
+        ("hnr_small_k6_v3.pt", {"k_neighbors": 6}),
+    ],
+)
 def test_shipped_v3_ablations_differ_from_v3_only_in_their_flag(name, flag):
     """The ablations at v3's scale: v3's recipe (CLIP version 2, 11,000 steps, 64,049 future
     views) trained from scratch with one flag changed, its config shipped beside it."""
