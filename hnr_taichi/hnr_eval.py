@@ -305,7 +305,17 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    model, ckpt = _load_model(cfg.checkpoint)
+    # every file is loaded once: a checkpoint named twice (say --k-checkpoints 6=X and
+    # --compare k6=X) is one model under two names, rendered once per episode below
+    loaded: dict[Path, tuple[HNR, Any]] = {}
+
+    def load(path: str) -> tuple[HNR, Any]:
+        key = Path(recorded_asset(path)).resolve()
+        if key not in loaded:
+            loaded[key] = _load_model(path)
+        return loaded[key]
+
+    model, ckpt = load(cfg.checkpoint)
     extra = ckpt.extra if isinstance(ckpt.extra, dict) else {}
     train_cfg = extra.get("pretrain_config") or {}
     if train_cfg:
@@ -340,7 +350,7 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
     k_extra = dict(_parse_k_checkpoint(item) for item in cfg.k_checkpoints)
     for k in cfg.k_values:
         if k in k_extra:
-            k_models[k] = _load_model(k_extra[k])[0]
+            k_models[k] = load(k_extra[k])[0]
         elif k <= model.cfg.k_neighbors:
             k_models[k] = adapt_k(model, k)
         else:
@@ -349,13 +359,13 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
         if m is not None and m is not model:
             variants[f"k{k}"] = m
     if cfg.no_pos_checkpoint:
-        variants["no_pos_embedding"] = _load_model(cfg.no_pos_checkpoint)[0]
+        variants["no_pos_embedding"] = load(cfg.no_pos_checkpoint)[0]
     compared: list[str] = []  # models paired with "hnr" in "comparisons"
     if cfg.no_pos_checkpoint:
         compared.append("no_pos_embedding")
     for item in cfg.compare:
         name, path = _parse_compare(item)
-        other, other_ckpt = _load_model(path)
+        other, other_ckpt = load(path)
         other_extra = other_ckpt.extra if isinstance(other_ckpt.extra, dict) else {}
         if other_extra.get("clip_sha256") != extra.get("clip_sha256"):
             raise ValueError(
@@ -436,8 +446,11 @@ def evaluate(cfg: EvalConfig, encoder: Any | None = None) -> dict[str, Any]:
                 all_rgb, boxes_all[cells.reshape(-1)], nearest.repeat_interleave(k)
             ).reshape(n, k, -1)
             with torch.no_grad():
-                prepared = {name: m.prepare(cloud) for name, m in variants.items()}
-                preds = {name: m.render(prepared[name], fposes) for name, m in variants.items()}
+                renders: dict[int, Any] = {}  # by model: one render per distinct model
+                for m in variants.values():
+                    if id(m) not in renders:
+                        renders[id(m)] = m.render(m.prepare(cloud), fposes)
+                preds = {name: renders[id(m)] for name, m in variants.items()}
             observed = observed_fraction(
                 cloud, torch.from_numpy(real.depth), fposes, (gh, gw), cfg.coverage_radius
             )

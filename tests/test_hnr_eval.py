@@ -231,3 +231,35 @@ def test_default_checkpoint_loads_outside_the_checkout(tmp_path, monkeypatch):
     model, ckpt = _load_model(spec)
     reference = load_checkpoint(assets_dir() / DEFAULT_HNR_FILE, expected_model="hnr")
     assert ckpt.config == reference.config and ckpt.state["step"] == reference.state["step"]
+
+
+def test_a_checkpoint_named_twice_is_loaded_and_rendered_once(tmp_path, monkeypatch):
+    """--k-checkpoints 6=X with --compare k6=X (the ablation script's pairing) is one model
+    under two names: one load, one render per episode, the same rows."""
+    import hnr_taichi.hnr_eval as hnr_eval
+
+    main_ckpt, other = tmp_path / "hnr.pt", tmp_path / "other.pt"
+    _save(main_ckpt)
+    _save(other, seed=1)
+    loads, renders = [], []
+    real_load, real_render = hnr_eval._load_model, HNR.render
+    monkeypatch.setattr(hnr_eval, "_load_model", lambda p: loads.append(p) or real_load(p))
+
+    def counting_render(self, *args, **kwargs):
+        renders.append(id(self))
+        return real_render(self, *args, **kwargs)
+
+    monkeypatch.setattr(HNR, "render", counting_render)
+    same_path = str(tmp_path / "." / "other.pt")  # another spelling of the same file
+    cfg = EvalConfig(
+        checkpoint=str(main_ckpt),
+        compare=(f"a={other}", f"b={same_path}"),
+        **{**TINY, "k_values": (4,)},
+    )
+    result = evaluate(cfg)
+    episodes = {r["episode"] for r in result["per_view"]}
+    assert episodes and len(loads) == 2
+    assert len(renders) == 2 * len(episodes) and len(set(renders)) == 2
+    assert result["view"]["a"] == result["view"]["b"]
+    assert result["comparisons"]["a"] == result["comparisons"]["b"]
+    assert all(r["view"]["a"] == r["view"]["b"] for r in result["per_view"])
